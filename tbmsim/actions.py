@@ -1,0 +1,211 @@
+"""The action codec of the paper (SPEC.md "Actions") and the one function that applies a plan.
+
+A cutter's *target* says what happens to it: ``-1`` leave it, ``i`` (its own index) replace it,
+``j < i`` move it to ``j`` (the cutter at ``j`` is taken out, ``i`` gets a new cutter), ``j > i`` an
+invalid outward move (no change, counted and penalised as a moved cutter). The flat ``n*n``
+vector encodes one row of ``n`` values per cutter: a row whose maximum is below 0.9 leaves the
+cutter alone, otherwise its argmax is the target. Rows are applied from the outermost cutter
+inwards, each on the state as already changed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = [
+    "ACT_THRESHOLD",
+    "LEAVE",
+    "Move",
+    "Plan",
+    "PlanError",
+    "PlanOutcome",
+    "apply_plan",
+    "apply_targets",
+    "decode",
+    "decode_targets",
+    "encode",
+]
+
+ACT_THRESHOLD = 0.9
+LEAVE = -1
+
+
+class PlanError(ValueError):
+    """A plan an operator or a client asked for that breaks a rule of the codec."""
+
+    def __init__(self, field: str, rule: str) -> None:
+        super().__init__(f"{field}: {rule}")
+        self.field = field
+        self.rule = rule
+
+
+@dataclass(frozen=True, order=True)
+class Move:
+    """Take the cutter at ``source`` to position ``target`` (nearer the centre: target < source)."""
+
+    source: int
+    target: int
+
+    @property
+    def outward(self) -> bool:
+        return self.target > self.source
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to do at one cutterhead entry: cutters to replace and cutters to move."""
+
+    replace: tuple[int, ...] = ()
+    moves: tuple[Move, ...] = ()
+
+    def __post_init__(self) -> None:
+        # Canonical order so that equal plans compare equal however they were built.
+        object.__setattr__(self, "replace", tuple(sorted(int(i) for i in self.replace)))
+        object.__setattr__(
+            self, "moves", tuple(sorted(Move(int(m.source), int(m.target)) for m in self.moves))
+        )
+
+    @classmethod
+    def build(
+        cls, replace: Iterable[int] = (), moves: Iterable[tuple[int, int] | Move] = ()
+    ) -> Plan:
+        return cls(
+            tuple(replace),
+            tuple(m if isinstance(m, Move) else Move(int(m[0]), int(m[1])) for m in moves),
+        )
+
+    @property
+    def is_empty(self) -> bool:
+        """True when the plan does not enter the cutterhead."""
+        return not self.replace and not self.moves
+
+    @property
+    def acted_on(self) -> tuple[int, ...]:
+        return tuple(sorted({*self.replace, *(m.source for m in self.moves)}))
+
+    def validate(self, n_cutters: int) -> None:
+        """Raise :class:`PlanError` unless the plan can be carried out and encoded."""
+        for i in self.replace:
+            if not 0 <= i < n_cutters:
+                raise PlanError("replace", f"cutter index {i} is outside 0..{n_cutters - 1}")
+        if len(set(self.replace)) != len(self.replace):
+            raise PlanError("replace", "a cutter is listed more than once")
+        sources = [m.source for m in self.moves]
+        for m in self.moves:
+            for name, idx in (("from", m.source), ("to", m.target)):
+                if not 0 <= idx < n_cutters:
+                    raise PlanError(
+                        f"move.{name}", f"cutter index {idx} is outside 0..{n_cutters - 1}"
+                    )
+            if m.target == m.source:
+                raise PlanError("move", f"cutter {m.source} cannot be moved onto itself (replace it)")
+            if m.outward:
+                raise PlanError(
+                    "move",
+                    f"cutter {m.source} -> {m.target} is an outward move; cutters only move inward",
+                )
+        if len(set(sources)) != len(sources):
+            raise PlanError("move", "a cutter is moved more than once")
+        both = sorted(set(sources) & set(self.replace))
+        if both:
+            raise PlanError("move", f"cutter {both[0]} is both replaced and moved")
+
+    def to_targets(self, n_cutters: int) -> np.ndarray:
+        """Per-cutter targets (``-1`` leave, ``i`` replace, ``j`` move to ``j``)."""
+        targets = np.full(n_cutters, LEAVE, dtype=np.intp)
+        targets[list(self.replace)] = list(self.replace)
+        for m in self.moves:
+            targets[m.source] = m.target
+        return targets
+
+    @classmethod
+    def from_targets(cls, targets: Sequence[int] | np.ndarray) -> Plan:
+        targets = np.asarray(targets)
+        acted = np.flatnonzero(targets != LEAVE)
+        replace = [int(i) for i in acted if targets[i] == i]
+        moves = [Move(int(i), int(targets[i])) for i in acted if targets[i] != i]
+        return cls(tuple(replace), tuple(moves))
+
+
+@dataclass(frozen=True)
+class PlanOutcome:
+    """The state after a plan and what the plan did, as the reward needs it."""
+
+    state: np.ndarray
+    replaced: list[int] = field(default_factory=list)
+    moved_inward: list[int] = field(default_factory=list)
+    moved_wrong: list[int] = field(default_factory=list)
+
+    @property
+    def moved(self) -> list[int]:
+        """Sources of all moves, inward and wrong together (sorted)."""
+        return sorted(self.moved_inward + self.moved_wrong)
+
+    @property
+    def acted(self) -> bool:
+        return bool(self.replaced or self.moved_inward or self.moved_wrong)
+
+
+def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
+    """Per-cutter targets from the flat ``n*n`` action vector; never fails on finite input."""
+    rows = np.asarray(action, dtype=np.float64).reshape(n_cutters, n_cutters)
+    # NaN never passes the threshold: a malformed agent output leaves the cutter alone.
+    active = np.nan_to_num(rows.max(axis=1), nan=-np.inf) >= ACT_THRESHOLD
+    targets = np.where(active, np.nan_to_num(rows, nan=-np.inf).argmax(axis=1), LEAVE)
+    return targets.astype(np.intp)
+
+
+def decode(action: np.ndarray, n_cutters: int | None = None) -> Plan:
+    """The plan an action vector stands for (outward moves kept, so they can be counted)."""
+    action = np.asarray(action)
+    if n_cutters is None:
+        n_cutters = int(round(np.sqrt(action.size)))
+    return Plan.from_targets(decode_targets(action, n_cutters))
+
+
+def encode(plan: Plan, n_cutters: int) -> np.ndarray:
+    """The flat ``n*n`` float32 vector for a valid plan (raises :class:`PlanError` otherwise)."""
+    plan.validate(n_cutters)
+    action = np.full((n_cutters, n_cutters), -1.0, dtype=np.float32)
+    targets = plan.to_targets(n_cutters)
+    acted = np.flatnonzero(targets != LEAVE)
+    action[acted, targets[acted]] = 1.0
+    return action.reshape(-1)
+
+
+def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
+    """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``."""
+    new_state = np.array(state, dtype=np.float64, copy=True)
+    replaced: list[int] = []
+    inward: list[int] = []
+    wrong: list[int] = []
+    # Only the acted-on rows are visited; the order matters (a cutter moved onto j carries the
+    # life it has at that moment, and j's own row is applied after).
+    for i in np.flatnonzero(targets != LEAVE)[::-1].tolist():
+        j = int(targets[i])
+        if j == i:
+            new_state[i] = 1.0
+            replaced.append(i)
+        elif j < i:
+            new_state[j] = new_state[i]
+            new_state[i] = 1.0
+            inward.append(i)
+        else:
+            wrong.append(i)
+    replaced.reverse()
+    inward.reverse()
+    wrong.reverse()
+    return PlanOutcome(new_state, replaced, inward, wrong)
+
+
+def apply_plan(state: np.ndarray, plan: Plan) -> PlanOutcome:
+    """Carry out a plan on a state; outward moves change nothing but are reported as wrong."""
+    state = np.asarray(state)
+    n = state.shape[0]
+    for i in (*plan.replace, *(m.source for m in plan.moves), *(m.target for m in plan.moves)):
+        if not 0 <= i < n:
+            raise PlanError("plan", f"cutter index {i} is outside 0..{n - 1}")
+    return apply_targets(state, plan.to_targets(n))

@@ -1,0 +1,61 @@
+"""The reward of one stroke, eq. 4-6 of the paper as SPEC.md pins them down.
+
+Checked in this order, the first true one wins:
+
+1. fewer than ``n * t`` good cutters (life > 0): ``-1``;
+2. a bearing failure (when checking is on): ``bearing_failure_penalty``;
+3. no cutter acted on: ``n_good / n``;
+4. otherwise ``n_good/n - alpha*C_rw/C_w - beta*C_mw/C_w - gamma*(d_c + 1)/n - delta``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from tbmsim.config import SiteConfig
+
+__all__ = ["reward", "bearing_failure"]
+
+
+def reward(
+    state_after: np.ndarray,
+    replaced: Sequence[int],
+    moved: Sequence[int],
+    bearing_failure: bool,
+    config: SiteConfig,
+) -> float:
+    """Reward of the state after the action.
+
+    ``replaced`` are the replaced cutters, ``moved`` the sources of all moves (inward and
+    wrong, each counted at its source position).
+    """
+    n = config.n_cutters
+    n_good = int(np.count_nonzero(np.asarray(state_after) > 0))
+    if n_good < n * config.good_cutter_threshold:
+        return -1.0
+    if config.check_bearing_failure and bearing_failure:
+        return float(config.bearing_failure_penalty)
+    if not replaced and not moved:
+        return n_good / n
+    w = config.cutter_weights
+    c_w = float(w.sum())
+    c_rw = float(w[list(replaced)].sum()) if replaced else 0.0
+    c_mw = float(w[list(moved)].sum()) if moved else 0.0
+    acted = [*replaced, *moved]
+    # d_c = max - min of the acted-on indices; the published code adds 1 (SPEC.md follows it).
+    d_c = max(acted) - min(acted)
+    return (
+        n_good / n
+        - config.alpha * c_rw / c_w
+        - config.beta * c_mw / c_w
+        - config.gamma * (d_c + 1) / n
+        - config.delta
+    )
+
+
+def bearing_failure(state_after: np.ndarray, broken_by_blocky: Sequence[int] | np.ndarray) -> bool:
+    """True when a cutter that a blocky event broke is still at life 0 after the action."""
+    idx = np.asarray(broken_by_blocky, dtype=np.intp)
+    return bool(idx.size) and bool(np.any(np.asarray(state_after)[idx] == 0))
