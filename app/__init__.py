@@ -1,0 +1,1 @@
+"""The recommender service: FastAPI app, storage and model registry (issue 4)."""

@@ -1,0 +1,1 @@
+"""Storage of recommendations and operator feedback (SQLAlchemy 2.0, Alembic migrations)."""
