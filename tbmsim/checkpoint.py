@@ -1,0 +1,573 @@
+"""Checkpoints shared by the trainer and the service: a JSON manifest plus plain-tensor weights.
+
+A checkpoint is a folder holding ``manifest.json`` (a :class:`Manifest`) and ``policy.pt``, the
+Stable-Baselines3 policy's ``state_dict()`` saved with ``torch.save``. Loading never unpickles
+anything but tensors (``torch.load(weights_only=True)``), checks the weights' SHA-256 against
+the manifest and their shapes against the site, and rebuilds the networks as plain torch
+modules, so inference needs no Stable-Baselines3 object.
+
+The target networks (``actor_target``, ``critic_target``) are not saved: they are not needed for
+inference, and they would double the file. :func:`rebuild_sb3_model` restores them as copies of
+the online networks, which is how Stable-Baselines3 initialises them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from torch import nn
+
+from tbmsim.config import ConfigError, SiteConfig, build_config
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+__all__ = [
+    "Checkpoint",
+    "CheckpointError",
+    "MANIFEST_FILE",
+    "Manifest",
+    "OBSERVATION_FEATURES",
+    "library_versions",
+    "load_checkpoint",
+    "rebuild_sb3_model",
+    "save_checkpoint",
+    "scan_models",
+    "write_manifest",
+]
+
+MANIFEST_FILE = "manifest.json"
+MODEL_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+# Observation blocks a checkpoint may be trained on, each ``n_cutters`` values long.
+OBSERVATION_FEATURES: dict[str, str] = {
+    "cutter_life": "life of each cutter, 1 new, 0 broken or worn out",
+    "wear_last_stroke": "life lost by each cutter in the last stroke (life after the last plan "
+    "minus life now, floored at 0; 0 before the first stroke)",
+}
+_TARGET_PREFIXES = ("actor_target.", "critic_target.")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and what is wrong."""
+
+
+class Manifest(BaseModel):
+    """Everything needed to rebuild, trust and reproduce one trained policy."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+
+    schema_version: Literal[1] = 1
+    model_id: str = Field(pattern=MODEL_ID_PATTERN)
+    algorithm: Literal["TD3", "DDPG", "SAC", "PPO", "A2C"]
+    net_arch: list[int] = Field(min_length=1, description="Actor hidden layer sizes.")
+    critic_arch: list[int] | None = Field(
+        None, description="Critic (Q or value net) hidden sizes; None: the same as net_arch."
+    )
+    activation: Literal["tanh", "relu"]
+    observation_features: list[str] = Field(default_factory=lambda: ["cutter_life"], min_length=1)
+    observation_shape: list[int]
+    action_shape: list[int]
+    action_encoding: Literal["paper-flat"] = "paper-flat"
+    site_config: dict[str, Any]
+    preset: dict[str, Any]
+    preset_name: str
+    seeds: list[int]
+    timesteps: int = Field(ge=0)
+    validation: dict[str, Any] = Field(default_factory=dict)
+    evaluation: dict[str, Any] | None = None
+    library_versions: dict[str, str] = Field(default_factory=dict)
+    git_commit: str | None = None
+    created_at: datetime
+    parent_model_id: str | None = None
+    feedback_rows: int = Field(0, ge=0)
+    command: list[str] = Field(default_factory=list)
+    weights_file: str = Field("policy.pt", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+    @field_validator("observation_features")
+    @classmethod
+    def _known_features(cls, features: list[str]) -> list[str]:
+        for name in features:
+            if name not in OBSERVATION_FEATURES:
+                raise ValueError(
+                    f"unknown observation feature {name!r}; "
+                    f"known: {', '.join(OBSERVATION_FEATURES)}"
+                )
+        if len(set(features)) != len(features):
+            raise ValueError("an observation feature is listed twice")
+        return features
+
+    @field_validator("net_arch", "critic_arch")
+    @classmethod
+    def _positive_sizes(cls, sizes: list[int] | None) -> list[int] | None:
+        if sizes is not None and any(s < 1 for s in sizes):
+            raise ValueError("layer sizes must be at least 1")
+        return sizes
+
+
+def _activation(name: str) -> nn.Module:
+    return nn.Tanh() if name == "tanh" else nn.ReLU()
+
+
+def _linear_layers(weights: dict[str, torch.Tensor], prefix: str) -> list[nn.Linear]:
+    """The Linear layers stored under ``prefix`` (``prefix.N.weight`` or ``prefix.weight``)."""
+    if f"{prefix}.weight" in weights:
+        indices: list[str | None] = [None]
+    else:
+        pattern = re.compile(rf"^{re.escape(prefix)}\.(\d+)\.weight$")
+        found = sorted(int(m.group(1)) for k in weights if (m := pattern.match(k)))
+        indices = [str(i) for i in found]
+    layers = []
+    for index in indices:
+        stem = prefix if index is None else f"{prefix}.{index}"
+        weight, bias = weights.get(f"{stem}.weight"), weights.get(f"{stem}.bias")
+        if weight is None or bias is None or weight.ndim != 2 or bias.shape != weight.shape[:1]:
+            raise KeyError(f"{stem}: missing or malformed Linear weight/bias")
+        layer = nn.Linear(weight.shape[1], weight.shape[0])
+        with torch.no_grad():
+            layer.weight.copy_(weight)
+            layer.bias.copy_(bias)
+        layers.append(layer)
+    if not layers:
+        raise KeyError(f"{prefix}: no layers in the weights")
+    return layers
+
+
+def _mlp(layers: list[nn.Linear], activation: str, *, after_last: bool) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    for i, layer in enumerate(layers):
+        modules.append(layer)
+        if i < len(layers) - 1 or after_last:
+            modules.append(_activation(activation))
+    return nn.Sequential(*modules)
+
+
+def _hidden_sizes(layers: list[nn.Linear]) -> list[int]:
+    return [layer.out_features for layer in layers]
+
+
+@dataclass
+class _Networks:
+    actor: nn.Module
+    critic: nn.Module | None
+    critic_takes_action: bool
+    clip_actions: bool
+
+
+def _build_networks(manifest: Manifest, weights: dict[str, torch.Tensor]) -> _Networks:
+    """Plain torch modules equal to the SB3 policy's deterministic actor and first critic."""
+    act = manifest.activation
+    obs_dim = int(np.prod(manifest.observation_shape))
+    act_dim = int(np.prod(manifest.action_shape))
+    critic_arch = list(manifest.critic_arch or manifest.net_arch)
+    algo = manifest.algorithm
+    if algo in ("TD3", "DDPG"):
+        actor_layers = _linear_layers(weights, "actor.mu")
+        actor_hidden = _hidden_sizes(actor_layers)[:-1]
+        actor = nn.Sequential(_mlp(actor_layers, act, after_last=False), nn.Tanh())
+    elif algo == "SAC":
+        latent = _linear_layers(weights, "actor.latent_pi")
+        mu = _linear_layers(weights, "actor.mu")
+        actor_hidden = _hidden_sizes(latent)
+        actor_layers = [*latent, *mu]
+        # Deterministic SAC action: the squashed mean, tanh(mu(latent_pi(s))).
+        actor = nn.Sequential(_mlp(latent, act, after_last=True), mu[0], nn.Tanh())
+    else:
+        latent = _linear_layers(weights, "mlp_extractor.policy_net")
+        head = _linear_layers(weights, "action_net")
+        actor_hidden = _hidden_sizes(latent)
+        actor_layers = [*latent, *head]
+        actor = nn.Sequential(_mlp(latent, act, after_last=True), head[0])
+    if actor_hidden != list(manifest.net_arch):
+        raise ValueError(
+            f"actor hidden sizes {actor_hidden} differ from net_arch {manifest.net_arch}"
+        )
+    if actor_layers[0].in_features != obs_dim:
+        raise ValueError(
+            f"actor input size {actor_layers[0].in_features} differs from observation_shape "
+            f"{manifest.observation_shape}"
+        )
+    if actor_layers[-1].out_features != act_dim:
+        raise ValueError(
+            f"actor output size {actor_layers[-1].out_features} differs from action_shape "
+            f"{manifest.action_shape}"
+        )
+    if algo in ("PPO", "A2C"):
+        value_latent = _linear_layers(weights, "mlp_extractor.value_net")
+        value_head = _linear_layers(weights, "value_net")
+        critic_layers = [*value_latent, *value_head]
+        critic = nn.Sequential(_mlp(value_latent, act, after_last=True), value_head[0])
+        critic_in, takes_action = obs_dim, False
+        critic_hidden = _hidden_sizes(value_latent)
+    else:
+        critic_layers = _linear_layers(weights, "critic.qf0")
+        critic = _mlp(critic_layers, act, after_last=False)
+        critic_in, takes_action = obs_dim + act_dim, True
+        critic_hidden = _hidden_sizes(critic_layers)[:-1]
+    if critic_hidden != critic_arch:
+        raise ValueError(
+            f"critic hidden sizes {critic_hidden} differ from critic_arch {critic_arch}"
+        )
+    if critic_layers[0].in_features != critic_in or critic_layers[-1].out_features != 1:
+        raise ValueError(
+            f"critic maps {critic_layers[0].in_features} -> {critic_layers[-1].out_features}, "
+            f"expected {critic_in} -> 1"
+        )
+    actor.eval()
+    critic.eval()
+    return _Networks(actor, critic, takes_action, clip_actions=algo in ("PPO", "A2C"))
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: the manifest, the site it was trained for and plain torch networks.
+
+    ``q_value`` is the first critic's Q(s, a) for TD3, DDPG and SAC; for PPO and A2C, which
+    have no Q function, it is the value net's V(s) and the action is ignored.
+    """
+
+    path: Path
+    manifest: Manifest
+    site_config: SiteConfig
+    n_cutters: int
+    weights: dict[str, torch.Tensor] = field(repr=False)
+    _networks: _Networks = field(repr=False)
+
+    @property
+    def algorithm(self) -> str:
+        return self.manifest.algorithm
+
+    @property
+    def model_id(self) -> str:
+        return self.manifest.model_id
+
+    @property
+    def observation_size(self) -> int:
+        return int(np.prod(self.manifest.observation_shape))
+
+    @property
+    def action_size(self) -> int:
+        return int(np.prod(self.manifest.action_shape))
+
+    def observe(
+        self, cutter_life: np.ndarray, previous_life_after: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The observation vector the policy was trained on, from the manifest's features.
+
+        ``previous_life_after`` is the life of each cutter right after the last stroke's plan
+        (needed by ``wear_last_stroke``; None at the start of a drive).
+        """
+        life = np.asarray(cutter_life, dtype=np.float64).reshape(-1)
+        if life.shape[0] != self.n_cutters:
+            raise ValueError(f"cutter_life: expected {self.n_cutters} values, got {life.shape[0]}")
+        blocks = []
+        for feature in self.manifest.observation_features:
+            if feature == "cutter_life":
+                blocks.append(life)
+            elif feature == "wear_last_stroke":
+                if previous_life_after is None:
+                    blocks.append(np.zeros_like(life))
+                else:
+                    before = np.asarray(previous_life_after, dtype=np.float64).reshape(-1)
+                    if before.shape != life.shape:
+                        raise ValueError(
+                            f"previous_life_after: expected {self.n_cutters} values, "
+                            f"got {before.shape[0]}"
+                        )
+                    blocks.append(np.clip(before - life, 0.0, None))
+        return np.concatenate(blocks).astype(np.float32)
+
+    def _tensor(self, values: np.ndarray, size: int, name: str) -> torch.Tensor:
+        array = np.asarray(values, dtype=np.float32).reshape(-1)
+        if array.shape[0] != size:
+            raise ValueError(f"{name}: expected {size} values, got {array.shape[0]}")
+        return torch.as_tensor(array).unsqueeze(0)
+
+    def predict(self, observation: np.ndarray) -> np.ndarray:
+        """The deterministic action (flat ``n*n`` float32), as SB3's ``predict(deterministic)``."""
+        obs = self._tensor(observation, self.observation_size, "observation")
+        with torch.inference_mode():
+            action = self._networks.actor(obs)[0].numpy()
+        if self._networks.clip_actions:
+            action = np.clip(action, -1.0, 1.0)
+        return action.astype(np.float32)
+
+    def q_value(self, observation: np.ndarray, action: np.ndarray | None = None) -> float | None:
+        """Q(s, a) of the first critic (TD3, DDPG, SAC) or V(s) of the value net (PPO, A2C)."""
+        nets = self._networks
+        if nets.critic is None:
+            return None
+        obs = self._tensor(observation, self.observation_size, "observation")
+        with torch.inference_mode():
+            if nets.critic_takes_action:
+                if action is None:
+                    raise ValueError("action: a Q value needs the action")
+                act = self._tensor(action, self.action_size, "action")
+                value = nets.critic(torch.cat([obs, act], dim=1))
+            else:
+                value = nets.critic(obs)
+        return float(value.reshape(-1)[0])
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _format_errors(err: ValidationError) -> str:
+    return "; ".join(
+        f"{'.'.join(str(p) for p in e['loc']) or 'manifest'}: {e['msg']}" for e in err.errors()
+    )
+
+
+def read_manifest(path: str | Path) -> Manifest:
+    """Read and validate ``manifest.json`` of a checkpoint folder (or the file itself)."""
+    path = Path(path)
+    manifest_path = path / MANIFEST_FILE if path.is_dir() else path
+    try:
+        text = manifest_path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CheckpointError(f"{manifest_path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{manifest_path}: cannot read: {err}") from None
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{manifest_path}: not valid JSON: {err}") from None
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as err:
+        raise CheckpointError(f"{manifest_path}: invalid manifest: {_format_errors(err)}") from None
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """Load a checkpoint folder; raise :class:`CheckpointError` for anything wrong with it."""
+    folder = Path(path)
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: not a checkpoint folder")
+    manifest = read_manifest(folder)
+    manifest_path = folder / MANIFEST_FILE
+    try:
+        site = build_config(manifest.site_config)
+    except ConfigError as err:
+        raise CheckpointError(f"{manifest_path}: site_config: {err}") from None
+    n = site.n_cutters
+    expected_obs = [n * len(manifest.observation_features)]
+    if manifest.observation_shape != expected_obs:
+        raise CheckpointError(
+            f"{manifest_path}: observation_shape {manifest.observation_shape} does not fit "
+            f"{n} cutters x {len(manifest.observation_features)} features (expected {expected_obs})"
+        )
+    if manifest.action_shape != [n * n]:
+        raise CheckpointError(
+            f"{manifest_path}: action_shape {manifest.action_shape} does not fit {n} cutters "
+            f"(the paper's flat encoding needs [{n * n}])"
+        )
+    weights_path = folder / manifest.weights_file
+    if not weights_path.is_file():
+        raise CheckpointError(f"{weights_path}: no such file")
+    actual = _sha256(weights_path)
+    if actual != manifest.weights_sha256:
+        raise CheckpointError(
+            f"{weights_path}: sha256 {actual} does not match the manifest's "
+            f"{manifest.weights_sha256}"
+        )
+    try:
+        weights = torch.load(weights_path, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - any failure to read is one kind of error here
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(
+            f"{weights_path}: not a plain tensor file (refused by torch.load weights_only): "
+            f"{first_line}"
+        ) from None
+    if not isinstance(weights, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()
+    ):
+        raise CheckpointError(f"{weights_path}: expected a mapping of names to tensors")
+    weights = {k: v.detach().to(torch.float32) if v.is_floating_point() else v
+               for k, v in weights.items()}
+    try:
+        networks = _build_networks(manifest, weights)
+    except (KeyError, ValueError, RuntimeError) as err:
+        message = err.args[0] if err.args else str(err)
+        raise CheckpointError(
+            f"{weights_path}: weights do not match the manifest: {message}"
+        ) from None
+    return Checkpoint(folder, manifest, site, n, weights, networks)
+
+
+def scan_models(models_dir: str | Path) -> tuple[dict[str, Checkpoint], dict[str, str]]:
+    """Load every ``*/manifest.json`` folder; errors are collected per folder name, never raised."""
+    loaded: dict[str, Checkpoint] = {}
+    errors: dict[str, str] = {}
+    root = Path(models_dir)
+    if not root.is_dir():
+        return loaded, errors
+    for manifest_path in sorted(root.glob(f"*/{MANIFEST_FILE}")):
+        folder = manifest_path.parent
+        try:
+            checkpoint = load_checkpoint(folder)
+        except CheckpointError as err:
+            errors[folder.name] = str(err)
+            continue
+        if checkpoint.model_id in loaded:
+            errors[folder.name] = (
+                f"{manifest_path}: model_id {checkpoint.model_id!r} is already used by "
+                f"{loaded[checkpoint.model_id].path}"
+            )
+            continue
+        loaded[checkpoint.model_id] = checkpoint
+    return loaded, errors
+
+
+def library_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for package in ("torch", "numpy", "stable-baselines3", "gymnasium", "pydantic"):
+        try:
+            versions[package] = version(package)
+        except PackageNotFoundError:
+            continue
+    return versions
+
+
+def git_commit(repo: Path | None = None) -> str | None:
+    try:
+        result = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=repo or Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    commit = result.stdout.strip()
+    return commit if result.returncode == 0 and re.fullmatch(r"[0-9a-f]{40}", commit) else None
+
+
+def _atomic_write(path: Path, payload: bytes) -> None:
+    # A reader (the service scanning models/) never sees a half-written file.
+    fd, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(temp_name, 0o644)
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+
+
+def write_manifest(folder: str | Path, manifest: Manifest) -> None:
+    """Write ``manifest.json`` atomically (validated again first)."""
+    Manifest.model_validate(manifest.model_dump())
+    text = manifest.model_dump_json(indent=2) + "\n"
+    _atomic_write(Path(folder) / MANIFEST_FILE, text.encode("utf-8"))
+
+
+def policy_weights(model: BaseAlgorithm) -> dict[str, torch.Tensor]:
+    """The policy's tensors as saved: contiguous CPU copies, target networks left out."""
+    return {
+        key: value.detach().cpu().clone().contiguous()
+        for key, value in model.policy.state_dict().items()
+        if not key.startswith(_TARGET_PREFIXES)
+    }
+
+
+def save_checkpoint(model: BaseAlgorithm, folder: str | Path, **fields: Any) -> Checkpoint:
+    """Save an SB3 model's policy and its manifest into ``folder``; return it reloaded.
+
+    ``fields`` are :class:`Manifest` fields; ``algorithm``, the shapes, ``weights_sha256``,
+    ``library_versions``, ``git_commit`` and ``created_at`` are filled in when not given.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    weights_file = fields.get("weights_file", "policy.pt")
+    weights_path = folder / weights_file
+    fd, temp_name = tempfile.mkstemp(dir=folder, prefix=f".{weights_file}.")
+    os.close(fd)
+    try:
+        torch.save(policy_weights(model), temp_name)
+        os.chmod(temp_name, 0o644)
+        os.replace(temp_name, weights_path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    values: dict[str, Any] = {
+        "algorithm": type(model).__name__,
+        "observation_shape": [int(s) for s in model.observation_space.shape],
+        "action_shape": [int(s) for s in model.action_space.shape],
+        "library_versions": library_versions(),
+        "git_commit": git_commit(),
+        "created_at": datetime.now(UTC),
+        **fields,
+        "weights_sha256": _sha256(weights_path),
+    }
+    try:
+        manifest = Manifest.model_validate(values)
+    except ValidationError as err:
+        raise CheckpointError(
+            f"{folder / MANIFEST_FILE}: invalid manifest: {_format_errors(err)}"
+        ) from None
+    write_manifest(folder, manifest)
+    return load_checkpoint(folder)
+
+
+def rebuild_sb3_model(
+    checkpoint: Checkpoint, env: gym.Env, *, seed: int | None = None, **algorithm_overrides: Any
+) -> BaseAlgorithm:
+    """The Stable-Baselines3 agent of a checkpoint, to evaluate or to train further.
+
+    Built from the manifest's preset (``trainer.presets.Preset``) and loaded strictly; the
+    target networks start as copies of the online ones. Optimiser state, the replay buffer and
+    SAC's entropy coefficient are not part of a checkpoint and start afresh.
+    """
+    from trainer.presets import PresetError, build_preset
+
+    try:
+        preset = build_preset(checkpoint.manifest.preset, what="manifest preset")
+    except PresetError as err:
+        raise CheckpointError(f"{checkpoint.path / MANIFEST_FILE}: {err}") from None
+    if preset.algorithm != checkpoint.algorithm:
+        raise CheckpointError(
+            f"{checkpoint.path / MANIFEST_FILE}: preset algorithm {preset.algorithm} differs from "
+            f"algorithm {checkpoint.algorithm}"
+        )
+    kwargs = preset.algorithm_kwargs(checkpoint.action_size)
+    kwargs.update(algorithm_overrides)
+    model = preset.algorithm_class()("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
+    state = dict(checkpoint.weights)
+    for key in model.policy.state_dict():
+        if key.startswith(_TARGET_PREFIXES) and key not in state:
+            online = key.replace("_target.", ".", 1)
+            if online in state:
+                state[key] = state[online].clone()
+    try:
+        model.policy.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise CheckpointError(
+            f"{checkpoint.path / checkpoint.manifest.weights_file}: weights do not fit the "
+            f"preset's network: {str(err).splitlines()[0]}"
+        ) from None
+    return model

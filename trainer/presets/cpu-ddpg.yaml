@@ -1,0 +1,15 @@
+algorithm: DDPG
+description: "DDPG on a [256, 256] network for 2 CPU cores"
+timesteps: 100000
+eval_every: 10000
+eval_episodes: 5
+net_arch: [256, 256]
+activation: tanh
+learning_rate: 3.0e-04
+gamma: 0.9766519262714228
+action_noise: normal
+action_noise_sigma: 0.1
+buffer_size: 200000
+batch_size: 200
+learning_starts: 2000
+tau: 0.005
