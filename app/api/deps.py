@@ -1,0 +1,59 @@
+"""Dependencies of the routes, as ``Annotated`` aliases."""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request, Security, status
+from fastapi.security import APIKeyHeader
+
+from app.core.config import Settings, get_settings
+from app.db.session import Database
+from app.services.advisor import Advisor
+from app.services.registry import ModelRegistry
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_database(request: Request) -> Database:
+    return request.app.state.database
+
+
+def get_registry(request: Request) -> ModelRegistry:
+    return request.app.state.registry
+
+
+def get_advisor(request: Request) -> Advisor:
+    return request.app.state.advisor
+
+
+DatabaseDep = Annotated[Database, Depends(get_database)]
+RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
+AdvisorDep = Annotated[Advisor, Depends(get_advisor)]
+
+api_key_header = APIKeyHeader(
+    name="X-API-Key",
+    auto_error=False,
+    description="Needed by write endpoints when the service runs with TBM_API_KEY.",
+)
+
+
+def require_api_key(
+    settings: SettingsDep, api_key: Annotated[str | None, Security(api_key_header)]
+) -> None:
+    expected = settings.api_key
+    if expected is None:
+        return
+    # Constant-time comparison so the key cannot be guessed from response timings.
+    if api_key is None or not hmac.compare_digest(
+        api_key.encode("utf-8"), expected.get_secret_value().encode("utf-8")
+    ):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong X-API-Key header",
+            headers={"WWW-Authenticate": "X-API-Key"},
+        )
+
+
+WriteAccess = Depends(require_api_key)

@@ -1,0 +1,67 @@
+"""Error bodies: one shape for every 4xx, and validation errors that never echo the input.
+
+FastAPI's default 422 body repeats the offending input; a NaN or infinity in the body (Python's
+JSON parser accepts them) then cannot be encoded as JSON and the client gets a 500 instead.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from app.schemas import ErrorMessage
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorMessage, "description": "Missing or wrong X-API-Key (TBM_API_KEY set)."},
+    404: {"model": ErrorMessage, "description": "Unknown model or recommendation."},
+    503: {"model": ErrorMessage, "description": "No active model is loaded."},
+}
+
+
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {code: ERROR_RESPONSES[code] for code in codes}
+
+
+def field_name(loc: Sequence[Any]) -> str:
+    parts = [str(p) for p in loc]
+    if parts and parts[0] in ("body", "query", "path", "header"):
+        parts = parts[1:]
+    return ".".join(parts) or "body"
+
+
+def validation_error(field: Sequence[Any], message: str, kind: str) -> RequestValidationError:
+    """A 422 raised by a route for a rule that needs more than the schema (e.g. the model)."""
+    return RequestValidationError([{"loc": tuple(field), "msg": message, "type": kind}])
+
+
+def _clean(errors: Sequence[Any]) -> list[dict[str, Any]]:
+    cleaned = []
+    for error in errors:
+        loc = [p if isinstance(p, int) else str(p) for p in error.get("loc", ())]
+        msg = str(error.get("msg", ""))
+        if error.get("type") == "json_invalid":
+            # loc is ("body", character offset); say so instead of naming a field "21".
+            reason = (error.get("ctx") or {}).get("error")
+            where = f" at character {loc[1]}" if len(loc) > 1 else ""
+            msg = f"malformed JSON{where}" + (f": {reason}" if reason else "")
+            loc = ["body"]
+        cleaned.append({"loc": loc, "msg": msg, "type": str(error["type"])})
+    return cleaned
+
+
+async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    detail = _clean(exc.errors())
+    message = "; ".join(f"{field_name(e['loc'])}: {e['msg']}" for e in detail)
+    return JSONResponse(
+        status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+        content={"detail": detail, "message": message},
+    )
+
+
+def install(app: FastAPI) -> None:
+    app.add_exception_handler(RequestValidationError, on_validation_error)

@@ -1,0 +1,176 @@
+"""``POST /recommend`` (the model's plan, stored) and ``POST /evaluate`` (what-if, not stored)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from fastapi import APIRouter, HTTPException, status
+
+from app.api.deps import AdvisorDep, DatabaseDep, RegistryDep
+from app.api.errors import responses, validation_error
+from app.db import crud
+from app.db.models import Recommendation as RecommendationRow
+from app.schemas import (
+    Baseline,
+    EvaluateRequest,
+    Evaluation,
+    ModelRef,
+    MoveSpec,
+    Recommendation,
+    RecommendRequest,
+)
+from app.services.advisor import ScoredPlan, plan_moves, score_plan
+from app.services.registry import NoActiveModelError, UnknownModelError
+from tbmsim.actions import Move, Plan, PlanError
+from tbmsim.checkpoint import Checkpoint
+from tbmsim.config import SiteConfig
+
+router = APIRouter(tags=["recommend"])
+
+
+def resolve_model(registry: RegistryDep, model_id: str | None) -> Checkpoint:
+    try:
+        return registry.get(model_id)
+    except UnknownModelError as err:
+        loaded = ", ".join(sorted(registry.current.models)) or "none"
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, detail=f"{err}; loaded models: {loaded}"
+        ) from None
+    except NoActiveModelError:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail="no active model is loaded; name one in 'model' or see GET /models",
+        ) from None
+
+
+def check_cutters(
+    life: Sequence[float], blocky_broken: Sequence[int], n_cutters: int, whose: str
+) -> np.ndarray:
+    if len(life) != n_cutters:
+        raise validation_error(
+            ("body", "cutter_life"),
+            f"expected {n_cutters} values ({whose} has {n_cutters} cutters), got {len(life)}",
+            "length_mismatch",
+        )
+    for k, i in enumerate(blocky_broken):
+        if i >= n_cutters:
+            raise validation_error(
+                ("body", "blocky_broken", k),
+                f"cutter index {i} is outside 0..{n_cutters - 1}",
+                "cutter_index",
+            )
+    return np.asarray(life, dtype=np.float64)
+
+
+def _moves(plan: Plan) -> list[MoveSpec]:
+    return [MoveSpec(source=m.source, target=m.target) for m in plan.moves]
+
+
+def _scored_fields(scored: ScoredPlan) -> dict[str, object]:
+    return {
+        "replace": list(scored.plan.replace),
+        "move": _moves(scored.plan),
+        "enter_cutterhead": scored.enters,
+        "cutter_life_after": scored.state_after.tolist(),
+        "estimated_reward": scored.reward,
+        "good_cutters_after": scored.good_after,
+        "bearing_failure": scored.bearing_failure,
+        "warnings": scored.warnings,
+    }
+
+
+@router.post(
+    "/recommend",
+    response_model=Recommendation,
+    summary="The active (or named) model's plan for a cutterhead state, stored",
+    responses=responses(404, 503),
+)
+def recommend(
+    body: RecommendRequest, registry: RegistryDep, database: DatabaseDep, advisor: AdvisorDep
+) -> Recommendation:
+    checkpoint = resolve_model(registry, body.model)
+    life = check_cutters(
+        body.cutter_life, body.blocky_broken, checkpoint.n_cutters, f"model {checkpoint.model_id}"
+    )
+    needs_history = "wear_last_stroke" in checkpoint.manifest.observation_features
+    with database.writing() as session:
+        previous = None
+        if needs_history and body.tbm_id is not None:
+            previous = crud.previous_life_after(session, body.tbm_id, checkpoint.n_cutters)
+        advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
+        q_value = advice.q_value
+        warnings = list(advice.warnings)
+        if q_value is not None and not math.isfinite(q_value):
+            warnings.append("the critic's estimate is not a finite number; left out")
+            q_value = None
+        scored, base = advice.model_plan, advice.baseline
+        baseline_json = {
+            "policy": advice.baseline_policy,
+            "replace": list(base.plan.replace),
+            "move": plan_moves(base.plan),
+            "estimated_reward": base.reward,
+            "warnings": base.warnings,
+            "recommended_source": advice.recommended_source,
+        }
+        row = RecommendationRow(
+            tbm_id=body.tbm_id,
+            stroke=body.stroke,
+            model_id=checkpoint.model_id,
+            algorithm=checkpoint.algorithm,
+            cutter_life=[float(v) for v in body.cutter_life],
+            blocky_broken=list(body.blocky_broken),
+            replace=list(scored.plan.replace),
+            move=plan_moves(scored.plan),
+            estimated_reward=scored.reward,
+            do_nothing_reward=advice.do_nothing_reward,
+            q_value=q_value,
+            baseline=baseline_json,
+            warnings=warnings,
+            request=body.model_dump(mode="json"),
+        )
+        session.add(row)
+        session.flush()
+    fields = _scored_fields(scored)
+    fields["warnings"] = warnings
+    return Recommendation(
+        recommendation_id=row.id,
+        created_at=row.created_at,
+        model=ModelRef(id=checkpoint.model_id, algorithm=checkpoint.algorithm),
+        do_nothing_reward=advice.do_nothing_reward,
+        q_value=q_value,
+        recommended_source=advice.recommended_source,
+        baseline=Baseline(policy=advice.baseline_policy, **_scored_fields(base)),
+        tbm_id=body.tbm_id,
+        stroke=body.stroke,
+        **fields,
+    )
+
+
+@router.post(
+    "/evaluate",
+    response_model=Evaluation,
+    summary="Score the operator's own plan on a state (what-if; nothing is stored)",
+    responses=responses(404),
+)
+def evaluate(body: EvaluateRequest, registry: RegistryDep) -> Evaluation:
+    config: SiteConfig
+    model: ModelRef | None = None
+    if body.model is not None or registry.current.active is not None:
+        checkpoint = resolve_model(registry, body.model)
+        config = checkpoint.site_config
+        model = ModelRef(id=checkpoint.model_id, algorithm=checkpoint.algorithm)
+        whose = f"model {checkpoint.model_id}"
+    else:
+        config = SiteConfig()
+        whose = "the default site"
+    life = check_cutters(body.cutter_life, body.blocky_broken, config.n_cutters, whose)
+    plan = Plan(tuple(body.replace), tuple(Move(m.source, m.target) for m in body.move))
+    try:
+        plan.validate(config.n_cutters)
+    except PlanError as err:
+        raise validation_error(("body", *err.field.split(".")), err.rule, "plan_rule") from None
+    scored = score_plan(life, plan, body.blocky_broken, config)
+    do_nothing = score_plan(life, Plan(), body.blocky_broken, config)
+    return Evaluation(model=model, do_nothing_reward=do_nothing.reward, **_scored_fields(scored))

@@ -1,0 +1,161 @@
+"""Reads and writes of recommendations and feedback, shared by the routes and the export."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Select, func, select
+from sqlalchemy.orm import Session
+
+from app.db.models import Feedback, Recommendation
+from tbmsim.actions import Move, Plan, apply_plan
+
+
+def plan_of(replace: list[int], moves: list[dict[str, int]]) -> Plan:
+    return Plan(tuple(replace), tuple(Move(int(m["from"]), int(m["to"])) for m in moves))
+
+
+def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+    """Life of each cutter after what was done at the machine's last recommendation.
+
+    What was done is the operator's ``performed`` plan when the latest feedback says
+    'modified', nothing when it says 'rejected', else the recommended plan.
+    """
+    last = session.scalars(
+        select(Recommendation)
+        .where(Recommendation.tbm_id == tbm_id)
+        .order_by(Recommendation.created_at.desc())
+        .limit(1)
+    ).first()
+    if last is None or len(last.cutter_life) != n_cutters:
+        return None
+    feedback = session.scalars(
+        select(Feedback)
+        .where(Feedback.recommendation_id == last.id)
+        .order_by(Feedback.id.desc())
+        .limit(1)
+    ).first()
+    if feedback is not None and feedback.decision == "rejected":
+        plan = Plan()
+    elif feedback is not None and feedback.decision == "modified" and feedback.performed:
+        plan = plan_of(feedback.performed["replace"], feedback.performed["move"])
+    else:
+        plan = plan_of(last.replace, last.move)
+    return apply_plan(np.asarray(last.cutter_life, dtype=np.float64), plan).state
+
+
+@dataclass(frozen=True)
+class FeedbackFilter:
+    recommendation_id: str | None = None
+    decision: str | None = None
+    tbm_id: str | None = None
+    model_id: str | None = None
+    operator: str | None = None
+    since: datetime | None = None
+    until: datetime | None = None
+
+    def apply(self, stmt: Select[Any]) -> Select[Any]:
+        if self.recommendation_id is not None:
+            stmt = stmt.where(Feedback.recommendation_id == self.recommendation_id)
+        if self.decision is not None:
+            stmt = stmt.where(Feedback.decision == self.decision)
+        if self.tbm_id is not None:
+            stmt = stmt.where(Recommendation.tbm_id == self.tbm_id)
+        if self.model_id is not None:
+            stmt = stmt.where(Recommendation.model_id == self.model_id)
+        if self.operator is not None:
+            stmt = stmt.where(Feedback.operator == self.operator)
+        if self.since is not None:
+            stmt = stmt.where(Feedback.created_at >= self.since)
+        if self.until is not None:
+            stmt = stmt.where(Feedback.created_at < self.until)
+        return stmt
+
+
+def _joined() -> Select[tuple[Feedback, Recommendation]]:
+    return select(Feedback, Recommendation).join(
+        Recommendation, Feedback.recommendation_id == Recommendation.id
+    )
+
+
+def list_feedback(
+    session: Session, where: FeedbackFilter, limit: int, offset: int
+) -> tuple[list[tuple[Feedback, Recommendation]], int]:
+    total_stmt = where.apply(
+        select(func.count(Feedback.id)).join(
+            Recommendation, Feedback.recommendation_id == Recommendation.id
+        )
+    )
+    total = int(session.scalar(total_stmt) or 0)
+    stmt = where.apply(_joined()).order_by(Feedback.id).limit(limit).offset(offset)
+    rows = [(f, r) for f, r in session.execute(stmt).tuples()]
+    return rows, total
+
+
+def iter_feedback(
+    session: Session, where: FeedbackFilter, batch: int = 500
+) -> Iterator[tuple[Feedback, Recommendation]]:
+    stmt = where.apply(_joined()).order_by(Feedback.id).execution_options(yield_per=batch)
+    yield from session.execute(stmt).tuples()
+
+
+def export_row(feedback: Feedback, rec: Recommendation) -> dict[str, Any]:
+    """One training example: the state, what the model said and what the operator did."""
+    performed = feedback.performed
+    return {
+        "feedback_id": feedback.id,
+        "feedback_created_at": feedback.created_at.isoformat(),
+        "decision": feedback.decision,
+        "operator": feedback.operator,
+        "comment": feedback.comment,
+        "recommendation_id": rec.id,
+        "recommendation_created_at": rec.created_at.isoformat(),
+        "tbm_id": rec.tbm_id,
+        "stroke": rec.stroke,
+        "model_id": rec.model_id,
+        "algorithm": rec.algorithm,
+        "cutter_life": rec.cutter_life,
+        "blocky_broken": rec.blocky_broken,
+        "replace": rec.replace,
+        "move": rec.move,
+        "performed_replace": performed["replace"] if performed else None,
+        "performed_move": performed["move"] if performed else None,
+        "estimated_reward": rec.estimated_reward,
+        "do_nothing_reward": rec.do_nothing_reward,
+        "q_value": rec.q_value,
+        "baseline_replace": rec.baseline.get("replace"),
+        "baseline_move": rec.baseline.get("move"),
+        "baseline_reward": rec.baseline.get("estimated_reward"),
+    }
+
+
+# Column order of the CSV export; equal to the keys of export_row (a test holds them together).
+EXPORT_COLUMNS: tuple[str, ...] = (
+    "feedback_id",
+    "feedback_created_at",
+    "decision",
+    "operator",
+    "comment",
+    "recommendation_id",
+    "recommendation_created_at",
+    "tbm_id",
+    "stroke",
+    "model_id",
+    "algorithm",
+    "cutter_life",
+    "blocky_broken",
+    "replace",
+    "move",
+    "performed_replace",
+    "performed_move",
+    "estimated_reward",
+    "do_nothing_reward",
+    "q_value",
+    "baseline_replace",
+    "baseline_move",
+    "baseline_reward",
+)

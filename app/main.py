@@ -1,0 +1,106 @@
+"""The recommender service: ``create_app()`` builds it, ``app`` is the one uvicorn serves.
+
+Start-up (the lifespan) runs the database migrations, loads the checkpoints and the rule-based
+baseline; nothing is loaded at import, so a test can build a second app on another database or
+models folder in the same process.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import torch
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from prometheus_client import CollectorRegistry
+from prometheus_fastapi_instrumentator import Instrumentator
+
+from app.api import errors
+from app.api.routes import feedback, health, models, recommend
+from app.core.config import Settings, get_settings
+from app.db.session import Database
+from app.services.advisor import Advisor
+from app.services.registry import ModelRegistry
+
+log = logging.getLogger("app")
+
+DESCRIPTION = """Decision support for changing disc cutters on a TBM (TunnRL-CC).
+
+`POST /recommend` answers a cutterhead state with a trained policy's plan, scored by the
+simulation's reward (eq. 4-6) next to the best rule-based plan, and stores it; operators'
+feedback (`POST /feedback`) is exported for retraining. Write endpoints need `X-API-Key`
+when the service runs with `TBM_API_KEY`. Prometheus metrics: `GET /metrics`.
+"""
+
+
+def _configure_logging(level: str) -> None:
+    log.setLevel(level)
+    if not log.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    # One thread per forward pass: the networks are small and requests run in parallel.
+    torch.set_num_threads(settings.torch_threads)
+    database = Database(settings.database_url)
+    try:
+        database.migrate()
+    except Exception:
+        log.exception("cannot prepare the database at %s", database.engine.url)
+        database.dispose()
+        raise
+    registry = ModelRegistry(settings.models_dir, settings.active_model)
+    registry.reload()
+    app.state.database = database
+    app.state.registry = registry
+    app.state.advisor = Advisor()
+    log.info(
+        "serving with database %s, models from %s, baseline %s",
+        database.engine.url.render_as_string(hide_password=True),
+        settings.models_dir,
+        app.state.advisor.rule_name,
+    )
+    try:
+        yield
+    finally:
+        database.dispose()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new app; ``settings`` default to a fresh read of the environment (TBM_*)."""
+    settings = settings if settings is not None else Settings()
+    _configure_logging(settings.log_level)
+    app = FastAPI(
+        title="TBM cutter advisor",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    # Routes read settings through get_settings; each app answers with its own.
+    app.dependency_overrides[get_settings] = lambda: settings
+    errors.install(app)
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Content-Type", "X-API-Key"],
+        )
+    for module in (recommend, feedback, models, health):
+        app.include_router(module.router)
+    # A registry per app: two apps in one process must not register the same metrics twice.
+    Instrumentator(registry=CollectorRegistry(), excluded_handlers=["/metrics"]).instrument(
+        app
+    ).expose(app, endpoint="/metrics", include_in_schema=False)
+    return app
+
+
+app = create_app()

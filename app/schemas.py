@@ -1,0 +1,220 @@
+"""Request and response bodies of the API (pydantic v2), named by role.
+
+Cutter vectors are checked here for what needs no model (finite numbers in [0, 1], index
+ranges); their length is checked against the model's cutter count in the route, which answers
+422 naming ``cutter_life`` when it does not match.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+
+MAX_CUTTERS = 1024
+MAX_TEXT = 2000
+
+Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
+CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
+ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
+TbmId = Annotated[str, Field(min_length=1, max_length=128)]
+Decision = Literal["accepted", "rejected", "modified"]
+RecommendedSource = Literal["model", "baseline"]
+
+
+class _Body(BaseModel):
+    # Unknown fields are refused so that a typo ("blocky_brokn") is not silently ignored.
+    model_config = ConfigDict(extra="forbid")
+
+
+def _unique(values: list[int], field: str) -> list[int]:
+    seen: set[int] = set()
+    for v in values:
+        if v in seen:
+            raise ValueError(f"cutter {v} is listed more than once in {field}")
+        seen.add(v)
+    return values
+
+
+class MoveSpec(_Body):
+    """Move the cutter at ``from`` to position ``to`` (nearer the centre: ``to < from``)."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+    source: CutterIndex = Field(alias="from", description="Index of the cutter to move.")
+    target: CutterIndex = Field(alias="to", description="Index it goes to (< from).")
+
+
+class PlanSpec(_Body):
+    """A plan: cutters to replace and cutters to move inward."""
+
+    replace: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    move: list[MoveSpec] = Field(default_factory=list, max_length=MAX_CUTTERS)
+
+
+class RecommendRequest(_Body):
+    cutter_life: list[Life] = Field(
+        min_length=2,
+        max_length=MAX_CUTTERS,
+        description="Life of each cutter in [0, 1] (1 new, 0 broken), index 0 the centre-most; "
+        "exactly as many as the model's cutterhead has.",
+    )
+    model: ModelId | None = Field(None, description="Model id; default: the active model.")
+    blocky_broken: list[CutterIndex] = Field(
+        default_factory=list,
+        max_length=MAX_CUTTERS,
+        description="Cutters that blocky rock broke in the last stroke (bearing-failure term).",
+    )
+    tbm_id: TbmId | None = Field(None, description="Which machine; links successive strokes.")
+    stroke: int | None = Field(None, ge=0, le=10**9, description="Stroke number, for the record.")
+
+    @field_validator("blocky_broken")
+    @classmethod
+    def _blocky_unique(cls, v: list[int]) -> list[int]:
+        return _unique(v, "blocky_broken")
+
+
+class EvaluateRequest(PlanSpec):
+    cutter_life: list[Life] = Field(min_length=2, max_length=MAX_CUTTERS)
+    blocky_broken: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    model: ModelId | None = Field(
+        None, description="Model whose site settings score the plan; default: the active model."
+    )
+
+    @field_validator("blocky_broken")
+    @classmethod
+    def _blocky_unique(cls, v: list[int]) -> list[int]:
+        return _unique(v, "blocky_broken")
+
+
+class ModelRef(BaseModel):
+    id: str
+    algorithm: str
+
+
+class PlanScore(BaseModel):
+    """A plan with what it leads to on the requested state."""
+
+    model_config = ConfigDict(populate_by_name=True)
+
+    replace: list[int]
+    move: list[MoveSpec]
+    enter_cutterhead: bool
+    cutter_life_after: list[float]
+    estimated_reward: float = Field(description="Reward (eq. 4-6) of this plan on this state.")
+    good_cutters_after: int
+    bearing_failure: bool
+    warnings: list[str]
+
+
+class Baseline(PlanScore):
+    policy: str = Field(description="The rule-based policy that made this plan.")
+
+
+class Recommendation(BaseModel):
+    recommendation_id: str
+    created_at: datetime
+    model: ModelRef
+    replace: list[int] = Field(description="Cutters the model says to replace.")
+    move: list[MoveSpec] = Field(description="Cutters the model says to move inward.")
+    enter_cutterhead: bool
+    cutter_life_after: list[float]
+    estimated_reward: float
+    do_nothing_reward: float
+    q_value: float | None = Field(
+        description="The critic's estimate of the discounted return; null without a critic."
+    )
+    good_cutters_after: int
+    bearing_failure: bool
+    warnings: list[str] = Field(
+        description="Safety findings on the model's plan, and a note when the rule's plan "
+        "scores better on this state."
+    )
+    recommended_source: RecommendedSource = Field(
+        description="Which plan the service advises: 'model' or 'baseline' (the rule's plan, "
+        "when the model's is unsafe or scores below it)."
+    )
+    baseline: Baseline
+    tbm_id: str | None
+    stroke: int | None
+
+
+class Evaluation(PlanScore):
+    do_nothing_reward: float
+    model: ModelRef | None = Field(description="Whose site settings scored it (null: defaults).")
+
+
+class FeedbackCreate(_Body):
+    recommendation_id: str = Field(min_length=1, max_length=64)
+    decision: Decision
+    performed: PlanSpec | None = Field(
+        None,
+        validate_default=True,
+        description="What was done instead; required when decision is 'modified', not allowed "
+        "otherwise.",
+    )
+    operator: str | None = Field(None, max_length=200)
+    comment: str | None = Field(None, max_length=MAX_TEXT)
+
+    # A field validator (not a model validator) so that the error names ``performed``.
+    @field_validator("performed")
+    @classmethod
+    def _performed_matches_decision(
+        cls, performed: PlanSpec | None, info: ValidationInfo
+    ) -> PlanSpec | None:
+        decision = info.data.get("decision")
+        if decision == "modified" and performed is None:
+            raise ValueError("performed is required when decision is 'modified'")
+        if decision in ("accepted", "rejected") and performed is not None:
+            raise ValueError("performed is only allowed when decision is 'modified'")
+        return performed
+
+
+class FeedbackRead(BaseModel):
+    id: int
+    recommendation_id: str
+    decision: Decision
+    performed: PlanSpec | None
+    operator: str | None
+    comment: str | None
+    created_at: datetime
+    tbm_id: str | None
+    model_id: str
+
+
+class FeedbackPage(BaseModel):
+    items: list[FeedbackRead]
+    total: int
+    limit: int
+    offset: int
+
+
+class ModelInfo(BaseModel):
+    id: str
+    algorithm: str
+    n_cutters: int
+    active: bool
+    manifest: dict[str, Any]
+
+
+class ModelList(BaseModel):
+    active_model: str | None
+    models: list[ModelInfo]
+    errors: dict[str, str] = Field(description="Checkpoint folders that failed to load, and why.")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    ready: bool
+    model_loaded: bool
+    active_model: str | None
+    database: bool
+    detail: list[str]
+
+
+class ErrorMessage(BaseModel):
+    detail: str

@@ -1,0 +1,1 @@
+"""Domain services of the recommender: the model registry and the advisor."""

@@ -1,0 +1,161 @@
+"""What the service says about one cutterhead state: the model's plan, scored by ``tbmsim``
+exactly as the environment would score it, next to the best rule's plan, with safety checks.
+
+The estimated reward of a plan is eq. 4-6 on the state right after it, the bearing-failure term
+taken from the cutters that blocky rock broke in the last stroke (SPEC.md, "paper" mode). It is
+one stroke's reward, not the return: entering the cutterhead always costs now and pays later,
+so "the rule scores more on this state" usually means "the rule would wait".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tbmsim.actions import Move, Plan, apply_plan, decode
+from tbmsim.checkpoint import Checkpoint
+from tbmsim.config import SiteConfig
+from tbmsim.policies import best_rule
+from tbmsim.reward import bearing_failure, reward
+
+__all__ = ["Advice", "Advisor", "ScoredPlan", "plan_moves", "score_plan"]
+
+
+@dataclass(frozen=True)
+class ScoredPlan:
+    plan: Plan
+    state_after: np.ndarray
+    reward: float
+    good_after: int
+    bearing_failure: bool
+    warnings: list[str]
+
+    @property
+    def enters(self) -> bool:
+        return not self.plan.is_empty
+
+
+def plan_moves(plan: Plan) -> list[dict[str, int]]:
+    return [{"from": m.source, "to": m.target} for m in plan.moves]
+
+
+def safety_warnings(
+    state_after: np.ndarray, blocky_broken: Sequence[int], config: SiteConfig
+) -> list[str]:
+    warnings = []
+    good = int(np.count_nonzero(state_after > 0))
+    if good < config.min_good_cutters:
+        warnings.append(
+            f"plan leaves {good} good cutters, fewer than t*n = "
+            f"{config.good_cutter_threshold:g}*{config.n_cutters} (at least "
+            f"{config.min_good_cutters} needed)"
+        )
+    left_broken = [int(i) for i in blocky_broken if state_after[i] <= 0]
+    if left_broken:
+        listed = ", ".join(str(i) for i in left_broken)
+        warnings.append(
+            f"plan leaves cutter(s) {listed}, broken by blocky rock in the last stroke, at "
+            "life 0 (bearing failure)"
+        )
+    return warnings
+
+
+def score_plan(
+    life: np.ndarray, plan: Plan, blocky_broken: Sequence[int], config: SiteConfig
+) -> ScoredPlan:
+    outcome = apply_plan(life, plan)
+    state = outcome.state
+    failed = bearing_failure(state, list(blocky_broken))
+    value = reward(state, outcome.replaced, outcome.moved, failed, config)
+    return ScoredPlan(
+        plan=plan,
+        state_after=state,
+        reward=float(value),
+        good_after=int(np.count_nonzero(state > 0)),
+        bearing_failure=failed,
+        warnings=safety_warnings(state, blocky_broken, config),
+    )
+
+
+@dataclass(frozen=True)
+class Advice:
+    model_plan: ScoredPlan
+    do_nothing_reward: float
+    q_value: float | None
+    baseline_policy: str
+    baseline: ScoredPlan
+    warnings: list[str]
+    recommended_source: str
+
+
+class Advisor:
+    """Scores the model's plan and the best rule's plan for one state."""
+
+    def __init__(self) -> None:
+        self._rule = best_rule()
+
+    @property
+    def rule_name(self) -> str:
+        return self._rule.name
+
+    def rule_plan(self, life: np.ndarray) -> Plan:
+        # A private copy per call: some rules keep the last stroke's state, and requests run
+        # concurrently.
+        rule = self._rule.model_copy()
+        rule.reset()
+        plan = rule(life)
+        if not isinstance(plan, Plan):
+            plan = decode(np.asarray(plan), life.shape[0])
+        return plan
+
+    def advise(
+        self,
+        checkpoint: Checkpoint,
+        life: np.ndarray,
+        blocky_broken: Sequence[int],
+        previous_after: np.ndarray | None,
+    ) -> Advice:
+        config = checkpoint.site_config
+        observation = checkpoint.observe(life, previous_after)
+        action = checkpoint.predict(observation)
+        q_value = checkpoint.q_value(observation, action)
+        decoded = decode(action, checkpoint.n_cutters)
+        warnings: list[str] = []
+        outward = [m for m in decoded.moves if m.outward]
+        if outward:
+            # An outward move changes nothing on the machine (the env only penalises it), so
+            # the operator is not asked to do it.
+            listed = ", ".join(f"{m.source}->{m.target}" for m in outward)
+            warnings.append(
+                f"model proposed outward move(s) {listed}, which cannot be done; dropped"
+            )
+        plan = Plan(decoded.replace, tuple(m for m in decoded.moves if not m.outward))
+        scored = score_plan(life, plan, blocky_broken, config)
+        warnings.extend(scored.warnings)
+        do_nothing = score_plan(life, Plan(), blocky_broken, config)
+        baseline = score_plan(life, self.rule_plan(life), blocky_broken, config)
+        source = "model"
+        if scored.warnings and not baseline.warnings:
+            source = "baseline"
+            warnings.append("the rule-based plan passes the safety checks that this plan fails")
+        if baseline.reward > scored.reward + 1e-12:
+            source = "baseline"
+            warnings.append(
+                f"the rule-based plan ({self.rule_name}) scores {baseline.reward:.4f} on this "
+                f"state, more than this plan's {scored.reward:.4f}"
+            )
+        return Advice(
+            model_plan=scored,
+            do_nothing_reward=do_nothing.reward,
+            q_value=q_value,
+            baseline_policy=self.rule_name,
+            baseline=baseline,
+            warnings=warnings,
+            recommended_source=source,
+        )
+
+
+def plan_from_spec(replace: Sequence[int], moves: Sequence[tuple[int, int]]) -> Plan:
+    return Plan(tuple(int(i) for i in replace), tuple(Move(int(s), int(t)) for s, t in moves))

@@ -1,0 +1,115 @@
+"""The checkpoints the service can answer with, and which one is active.
+
+A scan of ``models_dir`` (``tbmsim.checkpoint.scan_models``) yields a new immutable
+:class:`ModelSet` that replaces the old one in a single assignment, so a request always sees a
+consistent set. A reload never makes things worse: a folder that fails to load keeps the
+version loaded before it (reported in ``errors``), and the active model stays when the one the
+settings now name cannot be loaded.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from tbmsim.checkpoint import Checkpoint, scan_models
+
+log = logging.getLogger(__name__)
+
+DEFAULT_FILE = "DEFAULT"
+
+
+@dataclass(frozen=True)
+class ModelSet:
+    models: dict[str, Checkpoint] = field(default_factory=dict)
+    active_id: str | None = None
+    errors: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def active(self) -> Checkpoint | None:
+        return self.models.get(self.active_id) if self.active_id else None
+
+
+class UnknownModelError(LookupError):
+    def __init__(self, model_id: str) -> None:
+        super().__init__(f"model {model_id!r} is not loaded")
+        self.model_id = model_id
+
+
+class NoActiveModelError(LookupError):
+    pass
+
+
+class ModelRegistry:
+    def __init__(self, models_dir: Path, active_override: str | None = None) -> None:
+        self.models_dir = Path(models_dir)
+        self.active_override = active_override
+        self.current = ModelSet()
+        self._lock = threading.Lock()
+
+    def wanted_active(self, models: dict[str, Checkpoint]) -> tuple[str | None, str]:
+        """The id the settings ask for, and where that choice came from."""
+        if self.active_override:
+            return self.active_override, "TBM_ACTIVE_MODEL"
+        default_file = self.models_dir / DEFAULT_FILE
+        try:
+            named = default_file.read_text(encoding="utf-8").strip()
+        except FileNotFoundError:
+            named = ""
+        except (OSError, UnicodeDecodeError) as err:
+            log.error("cannot read %s: %s", default_file, err)
+            named = ""
+        if named:
+            return named, str(default_file)
+        if not models:
+            return None, "no models"
+        newest = max(models.values(), key=lambda c: (c.manifest.created_at, c.model_id))
+        return newest.model_id, "newest by created_at"
+
+    def reload(self) -> ModelSet:
+        with self._lock:
+            previous = self.current
+            loaded, errors = scan_models(self.models_dir)
+            for folder, message in errors.items():
+                log.error("checkpoint %s refused: %s", folder, message)
+            models = dict(loaded)
+            errors = dict(errors)
+            # A folder that broke since the last scan keeps serving its earlier version.
+            for model_id, checkpoint in previous.models.items():
+                folder = checkpoint.path.name
+                if model_id not in models and folder in errors:
+                    models[model_id] = checkpoint
+                    errors[folder] += "; still serving the version loaded before"
+            wanted, source = self.wanted_active(models)
+            active = wanted
+            if wanted is not None and wanted not in models:
+                message = f"active model {wanted!r} (from {source}) is not loaded"
+                if previous.active_id in models:
+                    active = previous.active_id
+                    message += f"; keeping {active!r} active"
+                else:
+                    active = None
+                log.error(message)
+                errors["<active>"] = message
+            self.current = ModelSet(models, active, errors)
+            log.info(
+                "models loaded: %s; active: %s (%s)",
+                ", ".join(sorted(models)) or "none",
+                active,
+                source,
+            )
+            return self.current
+
+    def get(self, model_id: str | None) -> Checkpoint:
+        """The named model, or the active one when ``model_id`` is None."""
+        current = self.current
+        if model_id is None:
+            if current.active is None:
+                raise NoActiveModelError("no active model is loaded")
+            return current.active
+        try:
+            return current.models[model_id]
+        except KeyError:
+            raise UnknownModelError(model_id) from None

@@ -1,0 +1,168 @@
+"""Fixtures of the service tests: tiny checkpoints made once per session, and apps built on a
+fresh SQLite file (or PostgreSQL) per test.
+
+Models (``models`` folder, ``DEFAULT`` names ``tiny-td3``):
+- ``tiny-td3``: SB3 TD3, ``net_arch=[16]``, 200 steps on the default 41-cutter site.
+- ``small-replace``: a 5-cutter site, weights set so the plan is always "replace cutter 4".
+- ``small-idle``: the 5-cutter site, never acts.
+- ``small-history``: the 5-cutter site observing ``cutter_life`` and ``wear_last_stroke``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+from stable_baselines3 import TD3
+
+from app.core.config import Settings
+from app.main import create_app
+from tbmsim.checkpoint import save_checkpoint
+from tbmsim.config import SiteConfig
+from tbmsim.env import CutterChangingEnv
+
+torch.set_num_threads(1)
+
+# 1 m head with 0.1 m tracks: round(4.5) + 1 = 5 cutters.
+SMALL_SITE = SiteConfig(cutterhead_diameter=1.0)
+SMALL_N = SMALL_SITE.n_cutters
+DEFAULT_N = SiteConfig().n_cutters
+API_KEY = "s3cret-key"
+
+
+class _Spaces(gym.Env):
+    """Only the spaces, for building an SB3 agent whose weights are then set by hand."""
+
+    def __init__(self, obs_size: int, n_cutters: int) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (obs_size,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_cutters * n_cutters,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
+        return np.ones(self.observation_space.shape, dtype=np.float32), {}
+
+    def step(self, action):  # pragma: no cover - never stepped
+        raise NotImplementedError
+
+
+def _manifest_fields(model_id: str, site: SiteConfig, **extra) -> dict:
+    return {
+        "model_id": model_id,
+        "net_arch": [16],
+        "activation": "relu",
+        "site_config": site.model_dump(),
+        "preset": {"algorithm": "TD3", "net_arch": [16]},
+        "preset_name": "test-tiny",
+        "seeds": [0],
+        "timesteps": 200,
+        **extra,
+    }
+
+
+def _fixed_plan_model(obs_size: int, targets: dict[int, int]) -> TD3:
+    """A TD3 agent whose actor ignores its input and acts on ``targets`` (cutter -> target)."""
+    model = TD3("MlpPolicy", _Spaces(obs_size, SMALL_N), policy_kwargs={"net_arch": [16]}, seed=0)
+    last = model.policy.actor.mu[-2]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-5.0)
+        for cutter, target in targets.items():
+            last.bias[cutter * SMALL_N + target] = 5.0
+    return model
+
+
+@pytest.fixture(scope="session")
+def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("models")
+    env = CutterChangingEnv(SiteConfig(strokes_per_episode=50))
+    trained = TD3(
+        "MlpPolicy",
+        env,
+        policy_kwargs={"net_arch": [16]},
+        learning_starts=100,
+        buffer_size=1000,
+        seed=0,
+        device="cpu",
+    )
+    trained.learn(200)
+    save_checkpoint(trained, root / "tiny-td3", **_manifest_fields("tiny-td3", SiteConfig()))
+    save_checkpoint(
+        _fixed_plan_model(SMALL_N, {SMALL_N - 1: SMALL_N - 1}),
+        root / "small-replace",
+        **_manifest_fields("small-replace", SMALL_SITE),
+    )
+    save_checkpoint(
+        _fixed_plan_model(SMALL_N, {}),
+        root / "small-idle",
+        **_manifest_fields("small-idle", SMALL_SITE),
+    )
+    save_checkpoint(
+        _fixed_plan_model(2 * SMALL_N, {}),
+        root / "small-history",
+        **_manifest_fields(
+            "small-history", SMALL_SITE, observation_features=["cutter_life", "wear_last_stroke"]
+        ),
+    )
+    (root / "DEFAULT").write_text("tiny-td3\n", encoding="utf-8")
+    return root
+
+
+@pytest.fixture(scope="session")
+def trained_td3(models_dir: Path) -> TD3:
+    """The SB3 agent behind ``tiny-td3``, rebuilt from its checkpoint, for equality checks."""
+    from tbmsim.checkpoint import load_checkpoint, rebuild_sb3_model
+
+    checkpoint = load_checkpoint(models_dir / "tiny-td3")
+    return rebuild_sb3_model(checkpoint, CutterChangingEnv())
+
+
+def sqlite_url(folder: Path) -> str:
+    return f"sqlite:///{folder / 'service.sqlite'}"
+
+
+@pytest.fixture
+def database_url(tmp_path: Path) -> str:
+    return sqlite_url(tmp_path)
+
+
+@pytest.fixture
+def make_client(
+    models_dir: Path, database_url: str
+) -> Iterator[Callable[..., TestClient]]:
+    """Start an app (lifespan run) with settings overrides; all are shut down after the test."""
+    clients: list[TestClient] = []
+
+    def start(**overrides) -> TestClient:
+        values = {"models_dir": models_dir, "database_url": database_url, **overrides}
+        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield start
+    for client in reversed(clients):
+        client.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    return make_client()
+
+
+def postgres_url() -> str:
+    url = os.environ.get("TBM_TEST_POSTGRES_URL")
+    if not url:
+        pytest.skip("TBM_TEST_POSTGRES_URL is not set (CI=true turns this skip into a failure)")
+    return url
+
+
+def full_life(n: int = DEFAULT_N, **changes: float) -> list[float]:
+    life = [1.0] * n
+    for key, value in changes.items():
+        life[int(key.lstrip("c"))] = value
+    return life
