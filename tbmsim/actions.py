@@ -101,7 +101,9 @@ class Plan:
                         f"move.{name}", f"cutter index {idx} is outside 0..{n_cutters - 1}"
                     )
             if m.target == m.source:
-                raise PlanError("move", f"cutter {m.source} cannot be moved onto itself (replace it)")
+                raise PlanError(
+                    "move", f"cutter {m.source} cannot be moved onto itself (replace it)"
+                )
             if m.outward:
                 raise PlanError(
                     "move",
@@ -150,12 +152,18 @@ class PlanOutcome:
 
 
 def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
-    """Per-cutter targets from the flat ``n*n`` action vector; never fails on finite input."""
-    rows = np.asarray(action, dtype=np.float64).reshape(n_cutters, n_cutters)
-    # NaN never passes the threshold: a malformed agent output leaves the cutter alone.
-    active = np.nan_to_num(rows.max(axis=1), nan=-np.inf) >= ACT_THRESHOLD
-    targets = np.where(active, np.nan_to_num(rows, nan=-np.inf).argmax(axis=1), LEAVE)
-    return targets.astype(np.intp)
+    """Per-cutter targets from the flat ``n*n`` action vector; never fails."""
+    rows = np.asarray(action)
+    if rows.dtype.kind != "f":
+        rows = rows.astype(np.float64)
+    rows = rows.reshape(n_cutters, n_cutters)
+    # A row holding NaN has a NaN maximum, which never reaches the threshold: a malformed agent
+    # output leaves the cutter alone. Compared in the action's own precision, so a float32 0.9
+    # counts as reaching 0.9.
+    active = rows.max(axis=1) >= rows.dtype.type(ACT_THRESHOLD)
+    if not active.any():
+        return np.full(n_cutters, LEAVE, dtype=np.intp)
+    return np.where(active, rows.argmax(axis=1), LEAVE).astype(np.intp)
 
 
 def decode(action: np.ndarray, n_cutters: int | None = None) -> Plan:
@@ -177,28 +185,56 @@ def encode(plan: Plan, n_cutters: int) -> np.ndarray:
 
 
 def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
-    """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``."""
-    new_state = np.array(state, dtype=np.float64, copy=True)
-    replaced: list[int] = []
-    inward: list[int] = []
-    wrong: list[int] = []
-    # Only the acted-on rows are visited; the order matters (a cutter moved onto j carries the
-    # life it has at that moment, and j's own row is applied after).
-    for i in np.flatnonzero(targets != LEAVE)[::-1].tolist():
-        j = int(targets[i])
-        if j == i:
-            new_state[i] = 1.0
-            replaced.append(i)
-        elif j < i:
-            new_state[j] = new_state[i]
-            new_state[i] = 1.0
-            inward.append(i)
-        else:
-            wrong.append(i)
-    replaced.reverse()
-    inward.reverse()
-    wrong.reverse()
-    return PlanOutcome(new_state, replaced, inward, wrong)
+    """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``.
+
+    Applying the rows one by one from the outside in is equivalent to this closed form: a
+    position's final life is 1 if it was replaced or moved away; otherwise it holds what the last
+    mover onto it brought, i.e. the mover with the smallest index among those targeting it (rows
+    run outside-in), and what a mover brings is, recursively, its own position's value. Following
+    those "who wrote me" pointers to a position nobody wrote gives the life that ends up there;
+    pointer jumping resolves every chain in log2(n) numpy steps instead of a loop over rows.
+    """
+    original = np.asarray(state, dtype=np.float64)
+    targets = np.asarray(targets)
+    n = original.shape[0]
+    index = _index(n)
+    acted = targets != LEAVE
+    if not acted.any():
+        return PlanOutcome(original.copy(), [], [], [])
+    replace_mask = targets == index
+    inward_mask = acted & (targets < index)
+    sources = index[inward_mask]
+    if sources.size:
+        writer = np.full(n, n, dtype=np.intp)
+        np.minimum.at(writer, targets[sources], sources)
+        pointer = np.where(writer < n, writer, index)
+        # Chains are short in practice; stop as soon as every pointer reaches its root.
+        for _ in range(n):
+            jumped = pointer[pointer]
+            if np.array_equal(jumped, pointer):
+                break
+            pointer = jumped
+        new_state = original[pointer]
+    else:
+        new_state = original.copy()
+    new_state[replace_mask | inward_mask] = 1.0
+    return PlanOutcome(
+        new_state,
+        index[replace_mask].tolist(),
+        sources.tolist(),
+        index[targets > index].tolist(),
+    )
+
+
+_INDEX: dict[int, np.ndarray] = {}
+
+
+def _index(n: int) -> np.ndarray:
+    index = _INDEX.get(n)
+    if index is None:
+        index = _INDEX[n] = np.arange(n)
+        index.flags.writeable = False
+    return index
 
 
 def apply_plan(state: np.ndarray, plan: Plan) -> PlanOutcome:

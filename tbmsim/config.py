@@ -70,7 +70,9 @@ class SiteConfig(BaseModel):
                 f"alpha + beta + gamma + delta must sum to 1 (within 1e-9), got {total!r}"
             )
         if self.jv_high <= self.jv_low:
-            raise ValueError(f"jv_high ({self.jv_high}) must be greater than jv_low ({self.jv_low})")
+            raise ValueError(
+                f"jv_high ({self.jv_high}) must be greater than jv_low ({self.jv_low})"
+            )
         if self.track_spacing * 1.5 > self.cutterhead_diameter / 2:
             raise ValueError(
                 "track_spacing is too large for the cutterhead_diameter: fewer than 2 cutters fit"
@@ -86,7 +88,9 @@ class SiteConfig(BaseModel):
     @cached_property
     def n_cutters(self) -> int:
         """n = round((D/2 - spacing/2) / spacing) + 1 (Python's round, as SPEC.md says)."""
-        return round((self.cutterhead_diameter / 2 - self.track_spacing / 2) / self.track_spacing) + 1
+        return (
+            round((self.cutterhead_diameter / 2 - self.track_spacing / 2) / self.track_spacing) + 1
+        )
 
     @cached_property
     def cutter_radii(self) -> np.ndarray:
@@ -103,6 +107,16 @@ class SiteConfig(BaseModel):
     def cutter_weights(self) -> np.ndarray:
         """w = linspace(1, 2, n): outer cutters cost more to work on."""
         return np.linspace(1.0, 2.0, self.n_cutters)
+
+    @cached_property
+    def cutter_weight_list(self) -> list[float]:
+        """The weights as Python floats (summed per stroke over a few indices)."""
+        return self.cutter_weights.tolist()
+
+    @cached_property
+    def cutter_weight_sum(self) -> float:
+        """C_w = sum(w)."""
+        return float(self.cutter_weights.sum())
 
     @cached_property
     def min_good_cutters(self) -> int:

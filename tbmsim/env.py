@@ -106,6 +106,21 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
             self.geology = load_geology_log(self.geology_log, self.config, self.np_random)
         else:
             self.geology = generate_geology(self.config, self.np_random)
+        g = self.geology
+        # Per-stroke wear of every cutter in one vectorised product; step() then only subtracts.
+        rotations = self.config.stroke_length / (g.penetration / 1000.0)
+        self._wear = rotations[:, None] * self._wear_per_rotation[None, :]
+        self._per_stroke = list(
+            zip(
+                g.jv.tolist(),
+                g.ucs.tolist(),
+                g.fpi.tolist(),
+                g.thrust.tolist(),
+                g.penetration.tolist(),
+                [b.tolist() for b in g.blocky_broken],
+                strict=True,
+            )
+        )
         self.state = np.ones(self.n_cutters, dtype=np.float64)
         self.stroke = 0
         return self.state.astype(np.float32), {
@@ -130,30 +145,30 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         state = outcome.state
         moved = outcome.moved
         config = self.config
+        blocky = self.geology.blocky_broken
         if config.bearing_check_mode == "paper":
-            failed = s > 0 and bearing_failure(state, self.geology.blocky_broken[s - 1])
+            failed = s > 0 and bearing_failure(state, blocky[s - 1])
         else:
-            failed = bearing_failure(state, self.geology.blocky_broken[s])
+            failed = bearing_failure(state, blocky[s])
         r = reward(state, outcome.replaced, moved, failed, config)
-        good = int(np.count_nonzero(state > 0))
+        good = int(np.count_nonzero(state))
 
-        penetration = float(self.geology.penetration[s])
-        rotations = config.stroke_length / (penetration / 1000.0)
-        state -= rotations * self._wear_per_rotation
+        state -= self._wear[s]
         np.maximum(state, 0.0, out=state)
-        broken = self.geology.blocky_broken[s]
-        state[broken] = 0.0
+        jv, ucs, fpi, thrust, penetration, broken = self._per_stroke[s]
+        if broken:
+            state[broken] = 0.0
         self.state = state
         self.stroke = s + 1
 
         info = {
             "stroke": s,
-            "jv": float(self.geology.jv[s]),
-            "ucs": float(self.geology.ucs[s]),
-            "fpi": float(self.geology.fpi[s]),
-            "thrust": float(self.geology.thrust[s]),
+            "jv": jv,
+            "ucs": ucs,
+            "fpi": fpi,
+            "thrust": thrust,
             "penetration": penetration,
-            "blocky_broken": broken.tolist(),
+            "blocky_broken": broken,
             "replaced": outcome.replaced,
             "moved": moved,
             "moves": [(i, int(targets[i])) for i in outcome.moved_inward],

@@ -70,7 +70,9 @@ class EvaluationResult(BaseModel):
     @property
     def strokes_between_entries(self) -> float:
         total_entries = sum(self.entries)
-        return float("inf") if total_entries == 0 else self.n_strokes * len(self.seeds) / total_entries
+        return (
+            float("inf") if total_entries == 0 else self.n_strokes * len(self.seeds) / total_entries
+        )
 
     n_strokes: int = 0
 
@@ -108,7 +110,7 @@ class EpisodeRecord:
 
     @property
     def entries(self) -> int:
-        return sum(1 for r, m in zip(self.replaced, self.moved) if r or m)
+        return sum(1 for r, m in zip(self.replaced, self.moved, strict=True) if r or m)
 
 
 PolicyLike = Callable[[np.ndarray], "Plan | np.ndarray"]
@@ -165,7 +167,9 @@ def evaluate(
     config = config or SiteConfig()
     env = CutterChangingEnv(config=config, geology_log=geology_log)
     n_s = config.strokes_per_episode
-    per: dict[str, list] = {k: [] for k in ("reward", "replaced", "moved", "broken", "entries", "bf")}
+    per: dict[str, list] = {
+        k: [] for k in ("reward", "replaced", "moved", "broken", "entries", "bf")
+    }
     episode_seeds = seeds(seed, episodes)
     for s in episode_seeds:
         rec = run_episode(policy, env, s)

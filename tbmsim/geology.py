@@ -136,16 +136,16 @@ def _parse_positive(value: str, line: int, column: str, *, allow_zero: bool) -> 
     try:
         number = float(value)
     except ValueError:
-        raise GeologyLogError(f"line {line}, column '{column}': {value!r} is not a number") from None
+        raise GeologyLogError(
+            f"line {line}, column '{column}': {value!r} is not a number"
+        ) from None
     if not np.isfinite(number) or number < 0 or (number == 0 and not allow_zero):
         rule = "a finite number >= 0" if allow_zero else "a finite number > 0"
         raise GeologyLogError(f"line {line}, column '{column}': {value!r} must be {rule}")
     return number
 
 
-def load_geology_log(
-    path: str | Path, config: SiteConfig, rng: np.random.Generator
-) -> Geology:
+def load_geology_log(path: str | Path, config: SiteConfig, rng: np.random.Generator) -> Geology:
     """Read a site's per-stroke geology from CSV so the simulation replays real ground.
 
     Columns: either ``jv`` and ``ucs`` (FPI, thrust, penetration and blocky events follow from

@@ -50,8 +50,10 @@ class _Rule(BaseModel):
 
     @property
     def name(self) -> str:
-        params = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                           for k, v in self.model_dump().items())
+        params = ", ".join(
+            f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+            for k, v in self.model_dump().items()
+        )
         return f"{self.kind}({params})" if params else self.kind
 
     def reset(self) -> None:
@@ -81,12 +83,16 @@ class ThresholdRule(_Rule):
     every cutter below ``y``. (x=0, y=0.5: "when any cutter hits zero, replace all under half".)"""
 
     kind: ClassVar[str] = "threshold"
-    x: float = Field(0.0, ge=0, le=1, description="Enter when a cutter's life is at or below x.")
+    x: float | None = Field(
+        0.0, ge=0, le=1, description="Enter when a cutter's life is at or below x (None: never)."
+    )
     k: int = Field(0, ge=0, description="Enter when fewer than k cutters are good.")
     y: float = Field(0.5, gt=0, le=1, description="At an entry replace every cutter below y.")
 
     def enter(self, life: np.ndarray) -> bool:
-        return bool(life.min() <= self.x or np.count_nonzero(life > 0) < self.k)
+        if self.x is not None and life.min() <= self.x:
+            return True
+        return bool(np.count_nonzero(life > 0) < self.k)
 
     def __call__(self, observation: np.ndarray) -> Plan:
         life = np.asarray(observation, dtype=np.float64)
@@ -114,8 +120,14 @@ class ThresholdMoveRule(ThresholdRule):
         for src in sorted((i for i in renew if life[i] >= self.move_min), reverse=True):
             if src in taken:
                 continue
-            targets = [j for j in renew if j < src and j not in taken and life[j] < life[src]
-                       and j not in {m.source for m in moves}]
+            targets = [
+                j
+                for j in renew
+                if j < src
+                and j not in taken
+                and life[j] < life[src]
+                and j not in {m.source for m in moves}
+            ]
             if not targets:
                 continue
             dst = min(targets, key=lambda j: (life[j], j))
@@ -131,7 +143,9 @@ class WearForecastRule(_Rule):
 
     kind: ClassVar[str] = "wear_forecast"
     x: float = Field(0.0, ge=0, le=1, description="Enter when a cutter's life is at or below x.")
-    horizon: float = Field(60.0, gt=0, description="Replace cutters failing within this many strokes.")
+    horizon: float = Field(
+        60.0, gt=0, description="Replace cutters failing within this many strokes."
+    )
     y: float = Field(0.0, ge=0, le=1, description="Also replace every cutter below y.")
 
     # The state this rule left after its last plan, to read the last stroke's wear from.
@@ -150,7 +164,9 @@ class WearForecastRule(_Rule):
                 # robust, and wear is proportional to radius.
                 wear = np.clip(after - life, 0.0, None)
                 radius = np.arange(1, len(life) + 1, dtype=np.float64) - 0.5
-                rate = float(np.median(wear[life > 0] / radius[life > 0])) if np.any(life > 0) else 0.0
+                rate = (
+                    float(np.median(wear[life > 0] / radius[life > 0])) if np.any(life > 0) else 0.0
+                )
                 per_stroke = rate * radius
             else:
                 per_stroke = np.zeros_like(life)

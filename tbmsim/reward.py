@@ -32,17 +32,18 @@ def reward(
     wrong, each counted at its source position).
     """
     n = config.n_cutters
-    n_good = int(np.count_nonzero(np.asarray(state_after) > 0))
+    # Life is never negative, so "good" (> 0) is "non-zero".
+    n_good = int(np.count_nonzero(np.asarray(state_after)))
     if n_good < n * config.good_cutter_threshold:
         return -1.0
     if config.check_bearing_failure and bearing_failure:
         return float(config.bearing_failure_penalty)
     if not replaced and not moved:
         return n_good / n
-    w = config.cutter_weights
-    c_w = float(w.sum())
-    c_rw = float(w[list(replaced)].sum()) if replaced else 0.0
-    c_mw = float(w[list(moved)].sum()) if moved else 0.0
+    w = config.cutter_weight_list
+    c_w = config.cutter_weight_sum
+    c_rw = sum(w[i] for i in replaced)
+    c_mw = sum(w[i] for i in moved)
     acted = [*replaced, *moved]
     # d_c = max - min of the acted-on indices; the published code adds 1 (SPEC.md follows it).
     d_c = max(acted) - min(acted)
@@ -57,5 +58,6 @@ def reward(
 
 def bearing_failure(state_after: np.ndarray, broken_by_blocky: Sequence[int] | np.ndarray) -> bool:
     """True when a cutter that a blocky event broke is still at life 0 after the action."""
-    idx = np.asarray(broken_by_blocky, dtype=np.intp)
-    return bool(idx.size) and bool(np.any(np.asarray(state_after)[idx] == 0))
+    if len(broken_by_blocky) == 0:
+        return False
+    return bool(np.any(np.asarray(state_after)[np.asarray(broken_by_blocky, dtype=np.intp)] == 0))

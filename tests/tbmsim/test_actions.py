@@ -1,0 +1,131 @@
+import numpy as np
+import pytest
+
+from tbmsim.actions import (
+    Move,
+    Plan,
+    PlanError,
+    apply_plan,
+    apply_targets,
+    decode,
+    decode_targets,
+    encode,
+)
+
+N = 5
+
+
+def action(rows: dict[int, tuple[int, float]], n=N, fill=-1.0):
+    a = np.full((n, n), fill, dtype=np.float32)
+    for i, (j, value) in rows.items():
+        a[i, j] = value
+    return a.reshape(-1)
+
+
+def test_threshold_at_point_nine():
+    assert decode(action({2: (2, 0.8999)}), N).is_empty
+    assert decode(action({2: (2, 0.9)}), N) == Plan(replace=(2,))
+
+
+def test_argmax_decides_replace_move_and_wrong():
+    a = action({4: (1, 0.95), 3: (3, 0.99), 1: (3, 1.0)})
+    targets = decode_targets(a, N)
+    assert targets.tolist() == [-1, 3, -1, 3, 1]
+    plan = decode(a, N)
+    assert plan.replace == (3,)
+    assert Move(4, 1) in plan.moves
+    assert Move(1, 3) in plan.moves  # outward: kept so it can be counted
+
+
+def test_decode_never_fails_on_garbage():
+    a = np.full(N * N, np.nan, dtype=np.float32)
+    a[3] = 1.0  # row 0 holds NaN: its maximum is NaN, which never reaches the threshold
+    a[N * 4 : N * 5] = [1.0, -1, -1, -1, -1]
+    assert decode(a, N) == Plan(moves=(Move(4, 0),))
+    assert decode(np.arange(N * N), N).moves[0] == Move(0, N - 1)  # integers are fine too
+    decode(np.random.default_rng(0).normal(size=N * N) * 10, N)
+
+
+def test_outward_move_changes_nothing_but_counts():
+    state = np.array([0.1, 0.2, 0.3, 0.4, 0.5])
+    out = apply_targets(state, decode_targets(action({1: (3, 1.0)}), N))
+    np.testing.assert_array_equal(out.state, state)
+    assert out.moved_wrong == [1]
+    assert out.moved == [1]
+    assert out.acted
+
+
+def test_outermost_first_move_onto_cutter_that_is_itself_moved():
+    # 4 -> 2 first (outermost first), then 2 -> 0 carries the life that 4 brought to 2.
+    state = np.array([0.0, 0.6, 0.2, 0.7, 0.9])
+    out = apply_plan(state, Plan.build(moves=[(4, 2), (2, 0)]))
+    np.testing.assert_allclose(out.state, [0.9, 0.6, 1.0, 0.7, 1.0])
+    assert out.moved_inward == [2, 4]
+
+
+def test_move_onto_cutter_that_is_then_replaced():
+    state = np.array([0.0, 0.6, 0.2, 0.7, 0.9])
+    out = apply_plan(state, Plan.build(replace=[1], moves=[(3, 1)]))
+    # 3 -> 1 first, then 1 is replaced: the moved cutter is thrown away.
+    np.testing.assert_allclose(out.state, [0.0, 1.0, 0.2, 1.0, 0.9])
+    assert out.replaced == [1] and out.moved_inward == [3]
+
+
+def test_apply_does_not_mutate_input():
+    state = np.zeros(N)
+    apply_plan(state, Plan(replace=(0, 1)))
+    assert not state.any()
+
+
+def test_encode_decode_round_trip():
+    plan = Plan.build(replace=[0, 4], moves=[(3, 1), (2, 0)])
+    vector = encode(plan, N)
+    assert vector.shape == (N * N,) and vector.dtype == np.float32
+    assert decode(vector, N) == plan
+
+
+@pytest.mark.parametrize(
+    ("plan", "field", "words"),
+    [
+        (Plan(replace=(5,)), "replace", "outside 0..4"),
+        (Plan(replace=(-1,)), "replace", "outside"),
+        (Plan.build(moves=[(7, 1)]), "move.from", "outside"),
+        (Plan.build(moves=[(3, 9)]), "move.to", "outside"),
+        (Plan.build(moves=[(1, 3)]), "move", "outward move"),
+        (Plan.build(moves=[(2, 2)]), "move", "onto itself"),
+        (Plan.build(replace=[3], moves=[(3, 1)]), "move", "both replaced and moved"),
+        (Plan.build(moves=[(3, 1), (3, 0)]), "move", "more than once"),
+    ],
+)
+def test_invalid_plans_refused_by_encode(plan, field, words):
+    with pytest.raises(PlanError) as err:
+        encode(plan, N)
+    assert err.value.field == field
+    assert words in err.value.rule
+
+
+def test_plan_is_canonical():
+    assert Plan.build(replace=[3, 1]) == Plan.build(replace=[1, 3])
+    assert Plan().is_empty
+    assert Plan.build(replace=[2], moves=[(4, 0)]).acted_on == (2, 4)
+
+
+def test_closed_form_matches_sequential_application_on_random_plans():
+    rng = np.random.default_rng(0)
+    n = 12
+    for _ in range(2000):
+        state = rng.uniform(0, 1, n)
+        targets = np.where(rng.random(n) < 0.6, rng.integers(0, n, n), -1)
+        out = apply_targets(state, targets)
+        expected = state.copy()
+        for i in range(n - 1, -1, -1):
+            j = targets[i]
+            if j == i:
+                expected[i] = 1.0
+            elif 0 <= j < i:
+                expected[j] = expected[i]
+                expected[i] = 1.0
+        np.testing.assert_array_equal(out.state, expected)
+        assert out.replaced == [i for i in range(n) if targets[i] == i]
+        assert out.moved_inward == [i for i in range(n) if 0 <= targets[i] < i]
+        assert out.moved_wrong == [i for i in range(n) if targets[i] > i]
