@@ -6,6 +6,7 @@ Models (``models`` folder, ``DEFAULT`` names ``tiny-td3``):
 - ``small-replace``: a 5-cutter site, weights set so the plan is always "replace cutter 4".
 - ``small-idle``: the 5-cutter site, never acts.
 - ``small-history``: the 5-cutter site observing ``cutter_life`` and ``wear_last_stroke``.
+- ``idle``: the default site, never acts.
 """
 
 from __future__ import annotations
@@ -64,15 +65,15 @@ def _manifest_fields(model_id: str, site: SiteConfig, **extra) -> dict:
     }
 
 
-def _fixed_plan_model(obs_size: int, targets: dict[int, int]) -> TD3:
+def _fixed_plan_model(obs_size: int, targets: dict[int, int], n: int = SMALL_N) -> TD3:
     """A TD3 agent whose actor ignores its input and acts on ``targets`` (cutter -> target)."""
-    model = TD3("MlpPolicy", _Spaces(obs_size, SMALL_N), policy_kwargs={"net_arch": [16]}, seed=0)
+    model = TD3("MlpPolicy", _Spaces(obs_size, n), policy_kwargs={"net_arch": [16]}, seed=0)
     last = model.policy.actor.mu[-2]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.fill_(-5.0)
         for cutter, target in targets.items():
-            last.bias[cutter * SMALL_N + target] = 5.0
+            last.bias[cutter * n + target] = 5.0
     return model
 
 
@@ -107,6 +108,11 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         **_manifest_fields(
             "small-history", SMALL_SITE, observation_features=["cutter_life", "wear_last_stroke"]
         ),
+    )
+    save_checkpoint(
+        _fixed_plan_model(DEFAULT_N, {}, DEFAULT_N),
+        root / "idle",
+        **_manifest_fields("idle", SiteConfig()),
     )
     (root / "DEFAULT").write_text("tiny-td3\n", encoding="utf-8")
     return root
