@@ -8,8 +8,16 @@ import tbmsim
 from tbmsim import CutterChangingEnv, Plan, SiteConfig, encode
 
 INFO_KEYS = {
-    "jv", "ucs", "fpi", "thrust", "penetration", "blocky_broken", "replaced", "moved",
-    "bearing_failure", "good_cutters",
+    "jv",
+    "ucs",
+    "fpi",
+    "thrust",
+    "penetration",
+    "blocky_broken",
+    "replaced",
+    "moved",
+    "bearing_failure",
+    "good_cutters",
 }
 
 

@@ -47,8 +47,20 @@ def test_thrust_is_capped_and_zero_jv_stays_finite():
 
 def test_blocky_chance_table():
     fpi = np.array([350, 300, 250, 200.5, 200, 150, 100.5, 100, 75, 50, 49.9, 10])
-    expected = [0, 1 / 100, 1 / 100, 1 / 100, 1 / 50, 1 / 50, 1 / 50, 1 / 10, 1 / 10, 1 / 10,
-                1 / 100, 1 / 100]
+    expected = [
+        0,
+        1 / 100,
+        1 / 100,
+        1 / 100,
+        1 / 50,
+        1 / 50,
+        1 / 50,
+        1 / 10,
+        1 / 10,
+        1 / 10,
+        1 / 100,
+        1 / 100,
+    ]
     np.testing.assert_allclose(blocky_failure_chance(fpi), expected)
 
 
@@ -87,8 +99,9 @@ def test_log_with_jv_ucs(tmp_path):
     g = load_geology_log(path, cfg, np.random.default_rng(0))
     np.testing.assert_allclose(g.jv, [10, 5, 2])
     assert g.penetration[0] == pytest.approx(
-        penetration_rate(thrust_force(np.array([10.0]), 8), fpi_blocky(np.array([10.0]),
-                                                                        np.array([100.0])), 8)[0]
+        penetration_rate(
+            thrust_force(np.array([10.0]), 8), fpi_blocky(np.array([10.0]), np.array([100.0])), 8
+        )[0]
     )
 
 
