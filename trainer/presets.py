@@ -166,9 +166,9 @@ class _LinearSchedule:
 def format_validation_error(err: ValidationError, what: str) -> str:
     parts = []
     for e in err.errors():
-        field = ".".join(str(p) for p in e["loc"]) or what
+        field = ".".join(str(p) for p in e["loc"])
         message = e["msg"].removeprefix("Value error, ")
-        parts.append(f"{field}: {message}")
+        parts.append(f"{field}: {message}" if field else message)
     return f"invalid {what}: " + "; ".join(parts)
 
 

@@ -1,0 +1,313 @@
+"""``python -m trainer``: train, evaluate, tune and retrain cutter-changing agents offline."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+DEFAULT_MODELS_DIR = Path("models")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 0")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be greater than 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m trainer",
+        description="Offline training of cutter-changing agents (TunnRL-CC) with "
+        "Stable-Baselines3.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    train = sub.add_parser("train", help="train agents from a preset; keep the best checkpoint")
+    train.add_argument("--preset", default="cpu-td3",
+                       help="preset name in trainer/presets/ or a YAML file (default cpu-td3)")
+    train.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="KEY=VALUE", help="override a preset field (repeatable)")
+    train.add_argument("--site", help="site config YAML (default: SPEC.md defaults)")
+    train.add_argument("--seeds", type=_positive_int, default=1,
+                       help="train N agents and keep the best by validation (default 1)")
+    train.add_argument("--seed", type=_non_negative_int, default=None,
+                       help="first training seed (default tbmsim.evaluation.TRAIN_SEED_BASE)")
+    train.add_argument("--timesteps", type=_positive_int, help="env steps per agent")
+    train.add_argument("--eval-every", type=_positive_int, help="validate every N env steps")
+    train.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
+    train.add_argument("--max-minutes", type=_positive_float,
+                       help="stop each agent after this wall time (best checkpoint kept)")
+    train.add_argument("--test-episodes", type=_non_negative_int, default=20,
+                       help="held-out episodes compared with the rules at the end (0: skip)")
+    train.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
+                       help="parent folder of the run folder (default models/)")
+    train.add_argument("--model-id", help="run folder name (default PRESET-UTCSTAMP)")
+    train.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+
+    evaluate = sub.add_parser("evaluate", help="a checkpoint vs the rule-based policies (Table 3)")
+    evaluate.add_argument("model", help="checkpoint folder, or a model id under models/")
+    evaluate.add_argument("--episodes", type=_positive_int, default=100,
+                          help="held-out episodes (default 100)")
+    evaluate.add_argument("--seed", type=_non_negative_int, default=None,
+                          help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
+    evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    evaluate.add_argument("--plot", type=Path, metavar="DIR",
+                          help="write a Fig. 11-style episode plot into DIR")
+    evaluate.add_argument("--write-manifest", action="store_true",
+                          help="store the comparison as the manifest's 'evaluation'")
+
+    optimize = sub.add_parser("optimize", help="Optuna search over a preset's hyperparameters")
+    optimize.add_argument("--preset", default="cpu-td3", help="preset to start from")
+    optimize.add_argument("--set", dest="overrides", action="append", default=[],
+                          metavar="KEY=VALUE", help="override a preset field before the search")
+    optimize.add_argument("--site", help="site config YAML")
+    optimize.add_argument("--storage", default="sqlite:///optuna.db",
+                          help="Optuna storage URL (default sqlite:///optuna.db)")
+    optimize.add_argument("--study", default=None, help="study name (default optimize-PRESET)")
+    optimize.add_argument("--trials", type=_positive_int, default=20, help="trials to run")
+    optimize.add_argument("--jobs", type=_positive_int, default=1, help="parallel trials")
+    optimize.add_argument("--timesteps", type=_positive_int, help="env steps per trial")
+    optimize.add_argument("--eval-every", type=_positive_int, help="validate (and prune) every N")
+    optimize.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
+    optimize.add_argument("--output", type=Path,
+                          help="preset YAML for the best parameters "
+                          "(default trainer/presets/STUDY.yaml)")
+    optimize.add_argument("--report", action="store_true",
+                          help="print the study's best trials and exit")
+    optimize.add_argument("--top", type=_positive_int, default=10, help="trials in --report")
+    optimize.add_argument("--quiet", action="store_true", help="no per-trial lines")
+
+    retrain = sub.add_parser("retrain", help="continue an off-policy agent with operator feedback")
+    retrain.add_argument("model", help="checkpoint folder, or a model id under models/")
+    retrain.add_argument("--feedback", required=True, metavar="DB_URL",
+                         help="the service's database URL (SQLAlchemy)")
+    retrain.add_argument("--timesteps", type=_positive_int, default=10_000,
+                         help="simulation steps after the feedback is loaded (default 10000)")
+    retrain.add_argument("--eval-every", type=_positive_int, help="validate every N env steps")
+    retrain.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
+    retrain.add_argument("--seed", type=_non_negative_int, default=0,
+                         help="seed of the training and of the feedback next-stroke geology")
+    retrain.add_argument("--only-model", action="store_true",
+                         help="use only feedback on this model's own recommendations")
+    retrain.add_argument("--test-episodes", type=_non_negative_int, default=20,
+                         help="held-out episodes compared with the rules at the end (0: skip)")
+    retrain.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
+                         help="parent folder of the new run folder (default models/)")
+    retrain.add_argument("--model-id", help="new model id (default PARENT-rN)")
+    retrain.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+    return parser
+
+
+def resolve_model(reference: str, models_dir: Path = DEFAULT_MODELS_DIR):
+    """A checkpoint from a folder path or a model id under ``models/``."""
+    from tbmsim.checkpoint import CheckpointError, load_checkpoint
+
+    path = Path(reference)
+    if not path.is_dir() and (models_dir / reference).is_dir():
+        path = models_dir / reference
+    if not path.is_dir():
+        raise CheckpointError(f"MODEL: {reference!r} is neither a folder nor a model id in "
+                              f"{models_dir}/")
+    return load_checkpoint(path)
+
+
+def _load_site(path: str | None):
+    from tbmsim.config import SiteConfig, load_config
+
+    return load_config(path) if path else SiteConfig()
+
+
+def _preset_with_overrides(args: argparse.Namespace):
+    from trainer.presets import apply_overrides, load_preset
+
+    name, preset = load_preset(args.preset)
+    overrides = list(args.overrides)
+    for option, key in (("timesteps", "timesteps"), ("eval_every", "eval_every"),
+                        ("eval_episodes", "eval_episodes")):
+        value = getattr(args, option, None)
+        if value is not None:
+            overrides.append(f"{key}={value}")
+    return name, apply_overrides(preset, overrides) if overrides else preset
+
+
+def _command_line(argv: list[str]) -> list[str]:
+    return ["python", "-m", "trainer", *argv]
+
+
+def _run_train(args: argparse.Namespace, argv: list[str]) -> int:
+    from tbmsim.evaluation import TRAIN_SEED_BASE
+    from trainer.training import TrainRequest, new_model_id, train
+
+    name, preset = _preset_with_overrides(args)
+    site = _load_site(args.site)
+    first = TRAIN_SEED_BASE if args.seed is None else args.seed
+    request = TrainRequest(
+        preset=preset,
+        preset_name=name,
+        site=site,
+        out_dir=args.out,
+        model_id=args.model_id or new_model_id(name),
+        seeds=list(range(first, first + args.seeds)),
+        command=_command_line(argv),
+        quiet=args.quiet,
+        max_minutes=args.max_minutes,
+        test_episodes=args.test_episodes,
+    )
+    checkpoint = train(request)
+    _print_summary(checkpoint)
+    return 0
+
+
+def _print_summary(checkpoint) -> None:
+    validation = checkpoint.manifest.validation
+    print(f"model {checkpoint.model_id} in {checkpoint.path}")
+    print(f"best validation reward {validation.get('mean_reward', float('nan')):.2f} "
+          f"at step {validation.get('timesteps')} on {validation.get('episodes')} episodes")
+    evaluation = checkpoint.manifest.evaluation
+    if evaluation:
+        from trainer.evaluate import comparison_table
+
+        print(comparison_table(evaluation))
+
+
+def _run_evaluate(args: argparse.Namespace, argv: list[str]) -> int:
+    from tbmsim.evaluation import TEST_SEED_BASE
+    from trainer.evaluate import (
+        comparison_table,
+        evaluate_checkpoint,
+        plot_episode,
+        store_evaluation,
+    )
+
+    checkpoint = resolve_model(args.model)
+    seed = TEST_SEED_BASE if args.seed is None else args.seed
+    comparison = evaluate_checkpoint(checkpoint, episodes=args.episodes, seed=seed)
+    if args.json:
+        print(json.dumps(comparison, indent=2))
+    else:
+        print(comparison_table(comparison))
+    if args.plot is not None:
+        path = plot_episode(checkpoint, args.plot, seed=seed)
+        print(f"plot written to {path}", file=sys.stderr)
+    if args.write_manifest:
+        store_evaluation(checkpoint, comparison, command=_command_line(argv))
+        print(f"evaluation stored in {checkpoint.path / 'manifest.json'}", file=sys.stderr)
+    return 0
+
+
+def _run_optimize(args: argparse.Namespace, argv: list[str]) -> int:
+    from trainer.optimize import OptimizeRequest, report, run_study
+
+    name, preset = _preset_with_overrides(args)
+    study = args.study or f"optimize-{name}"
+    if args.report:
+        print(report(args.storage, study, top=args.top))
+        return 0
+    request = OptimizeRequest(
+        preset=preset,
+        preset_name=name,
+        site=_load_site(args.site),
+        storage=args.storage,
+        study=study,
+        trials=args.trials,
+        jobs=args.jobs,
+        output=args.output,
+        quiet=args.quiet,
+        command=_command_line(argv),
+        fixed=frozenset(text.partition("=")[0].strip() for text in args.overrides),
+    )
+    path, best = run_study(request)
+    print(f"best trial {best.number}: validation reward {best.value:.2f}")
+    print(f"best parameters written to {path}")
+    return 0
+
+
+def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
+    from trainer.retrain import RetrainRequest, retrain
+
+    parent = resolve_model(args.model)
+    request = RetrainRequest(
+        parent=parent,
+        database_url=args.feedback,
+        timesteps=args.timesteps,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        seed=args.seed,
+        only_model=args.only_model,
+        out_dir=args.out,
+        model_id=args.model_id,
+        quiet=args.quiet,
+        test_episodes=args.test_episodes,
+        command=_command_line(argv),
+    )
+    checkpoint = retrain(request)
+    print(f"used {checkpoint.manifest.feedback_rows} feedback rows; parent "
+          f"{checkpoint.manifest.parent_model_id}")
+    _print_summary(checkpoint)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    import torch
+
+    # The machines are shared: one thread each is faster overall on 2 cores.
+    torch.set_num_threads(1)
+    from tbmsim.checkpoint import CheckpointError
+    from tbmsim.config import ConfigError
+    from trainer.presets import PresetError
+    from trainer.training import TrainerError
+
+    handlers = {"train": _run_train, "evaluate": _run_evaluate, "optimize": _run_optimize,
+                "retrain": _run_retrain}
+    try:
+        return handlers[args.command](args, argv)
+    except (CheckpointError, ConfigError, PresetError, TrainerError) as err:
+        message = " ".join(str(err).split())
+        sys.stderr.write(f"python -m trainer {args.command}: error: {message}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"python -m trainer {args.command}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,179 @@
+"""``trainer evaluate``: a checkpoint against the rule-based policies on the same held-out seeds.
+
+Every number reported comes from ``tbmsim.evaluation.TEST_SEED_BASE`` seeds (unless ``--seed``
+says otherwise). The paired comparison uses the per-seed reward differences agent - best rule.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tbmsim.checkpoint import Checkpoint, write_manifest
+from tbmsim.evaluation import (
+    TEST_SEED_BASE,
+    EvaluationResult,
+    paired_difference,
+    run_episode,
+)
+from tbmsim.evaluation import evaluate as evaluate_policy
+from tbmsim.policies import best_rule, rule_policies
+
+__all__ = [
+    "CheckpointPolicy",
+    "comparison_table",
+    "evaluate_checkpoint",
+    "plot_episode",
+    "store_evaluation",
+]
+
+# The paper's Table 3 (1000-stroke episodes), for the table's last rows.
+PAPER_TABLE_3 = {"TD3": 945.0, "DDPG": 879.0, "A2C": 650.0, "PPO": 637.0, "SAC": 205.0}
+
+
+class CheckpointPolicy:
+    """A checkpoint as a ``tbmsim`` policy: observation (cutter life) -> action vector."""
+
+    def __init__(self, checkpoint: Checkpoint) -> None:
+        self.checkpoint = checkpoint
+        self.name = f"{checkpoint.model_id} ({checkpoint.algorithm})"
+        self._after: np.ndarray | None = None
+        self._needs_history = "wear_last_stroke" in checkpoint.manifest.observation_features
+
+    def reset(self) -> None:
+        self._after = None
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        life = np.asarray(observation, dtype=np.float64)
+        action = self.checkpoint.predict(self.checkpoint.observe(life, self._after))
+        if self._needs_history:
+            from tbmsim.actions import apply_targets, decode_targets
+
+            targets = decode_targets(action, self.checkpoint.n_cutters)
+            self._after = apply_targets(life, targets).state
+        return action
+
+
+def _row(result: EvaluationResult) -> dict[str, Any]:
+    return {
+        "policy": result.policy,
+        "mean_reward": result.reward.mean,
+        "std_reward": result.reward.std,
+        "min_reward": result.reward.min,
+        "replaced_per_stroke": result.replaced.mean,
+        "moved_per_stroke": result.moved.mean,
+        "broken_per_stroke": result.broken.mean,
+        "entries": result.entries_stat.mean,
+        "bearing_failures": result.bearing_failures_stat.mean,
+    }
+
+
+def evaluate_checkpoint(
+    checkpoint: Checkpoint, episodes: int = 100, seed: int = TEST_SEED_BASE
+) -> dict[str, Any]:
+    """The agent and every rule on seeds ``seed .. seed+episodes-1`` plus the paired test."""
+    site = checkpoint.site_config
+    agent = evaluate_policy(CheckpointPolicy(checkpoint), site, episodes=episodes, seed=seed)
+    rules = [evaluate_policy(rule, site, episodes=episodes, seed=seed) for rule in rule_policies()]
+    best = best_rule()
+    best_result = next((r for r in rules if r.policy == best.name), None)
+    if best_result is None:
+        best_result = evaluate_policy(best, site, episodes=episodes, seed=seed)
+    paired = paired_difference(agent, best_result)
+    differences = (np.asarray(agent.episode_reward) - np.asarray(best_result.episode_reward))
+    return {
+        "seed": seed,
+        "episodes": episodes,
+        "strokes_per_episode": site.strokes_per_episode,
+        "evaluated_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "model": _row(agent),
+        "rules": [_row(r) for r in rules],
+        "best_rule": best.name,
+        "paired_difference": {
+            "versus": best.name,
+            "mean": paired["mean"],
+            "ci95_low": None if math.isnan(paired["low"]) else paired["low"],
+            "ci95_high": None if math.isnan(paired["high"]) else paired["high"],
+            "n": paired["n"],
+            "per_seed": [float(d) for d in differences],
+        },
+    }
+
+
+def store_evaluation(
+    checkpoint: Checkpoint, comparison: dict[str, Any], command: list[str]
+) -> None:
+    """Put a held-out comparison into the checkpoint's manifest (the weights are untouched)."""
+    manifest = checkpoint.manifest.model_copy(
+        update={"evaluation": {**comparison, "command": list(command)}}
+    )
+    write_manifest(checkpoint.path, manifest)
+
+
+def comparison_table(comparison: dict[str, Any]) -> str:
+    """A plain-text table like the paper's Table 3, the paired test below it."""
+    header = ("policy", "mean", "std", "min", "replaced/str", "moved/str", "broken/str", "entries")
+    rows = [comparison["model"], *comparison["rules"]]
+    lines = []
+    name_width = max(len(header[0]), *(len(r["policy"]) for r in rows))
+    lines.append(
+        f"{header[0]:<{name_width}}  " + "  ".join(f"{h:>12}" for h in header[1:])
+    )
+    lines.append("-" * len(lines[0]))
+    for row in rows:
+        values = (row["mean_reward"], row["std_reward"], row["min_reward"],
+                  row["replaced_per_stroke"], row["moved_per_stroke"],
+                  row["broken_per_stroke"], row["entries"])
+        formats = (".1f", ".1f", ".1f", ".3f", ".3f", ".3f", ".1f")
+        lines.append(
+            f"{row['policy']:<{name_width}}  "
+            + "  ".join(f"{v:>12{f}}" for v, f in zip(values, formats, strict=True))
+        )
+    paired = comparison["paired_difference"]
+    interval = (
+        f"[{paired['ci95_low']:.2f}, {paired['ci95_high']:.2f}]"
+        if paired["ci95_low"] is not None
+        else "(needs 2+ episodes)"
+    )
+    lines.append("")
+    lines.append(
+        f"held-out seeds {comparison['seed']}..{comparison['seed'] + comparison['episodes'] - 1}"
+        f" ({comparison['episodes']} episodes of {comparison['strokes_per_episode']} strokes)"
+    )
+    lines.append(
+        f"agent - {paired['versus']}: mean {paired['mean']:+.2f} per episode, "
+        f"95% interval {interval}"
+    )
+    lines.append(
+        "paper, Table 3 (its own site and code): "
+        + ", ".join(f"{k} {v:g}" for k, v in PAPER_TABLE_3.items())
+    )
+    return "\n".join(lines)
+
+
+def plot_episode(checkpoint: Checkpoint, folder: str | Path, seed: int = TEST_SEED_BASE) -> Path:
+    """Fig. 11-style plot of one held-out episode under the agent (and under the best rule)."""
+    from tbmsim.env import CutterChangingEnv
+    from tbmsim.plotting import plot_episode as draw_episode
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    env = CutterChangingEnv(config=checkpoint.site_config)
+    record = run_episode(CheckpointPolicy(checkpoint), env, seed)
+    path = draw_episode(
+        record,
+        folder / f"{checkpoint.model_id}-seed-{seed}.png",
+        title=f"{checkpoint.model_id}, seed {seed}: reward {record.total_reward:.1f}",
+    )
+    rule = best_rule()
+    rule_record = run_episode(rule, env, seed)
+    draw_episode(
+        rule_record,
+        folder / f"best-rule-seed-{seed}.png",
+        title=f"{rule.name}, seed {seed}: reward {rule_record.total_reward:.1f}",
+    )
+    return path
