@@ -92,7 +92,7 @@ def list_feedback(
     )
     total = int(session.scalar(total_stmt) or 0)
     stmt = where.apply(_joined()).order_by(Feedback.id).limit(limit).offset(offset)
-    rows = [(f, r) for f, r in session.execute(stmt).tuples()]
+    rows = [(f, r) for f, r in session.execute(stmt)]
     return rows, total
 
 
@@ -100,7 +100,8 @@ def iter_feedback(
     session: Session, where: FeedbackFilter, batch: int = 500
 ) -> Iterator[tuple[Feedback, Recommendation]]:
     stmt = where.apply(_joined()).order_by(Feedback.id).execution_options(yield_per=batch)
-    yield from session.execute(stmt).tuples()
+    # Rows unpack like (feedback, recommendation) tuples.
+    yield from session.execute(stmt)  # type: ignore[misc]
 
 
 def export_row(feedback: Feedback, rec: Recommendation) -> dict[str, Any]:

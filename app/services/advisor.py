@@ -100,11 +100,19 @@ class Advisor:
     def rule_name(self) -> str:
         return self._rule.name
 
-    def rule_plan(self, life: np.ndarray) -> Plan:
+    @property
+    def rule_uses_history(self) -> bool:
+        return "_after" in (self._rule.__pydantic_private__ or {})
+
+    def rule_plan(self, life: np.ndarray, previous_after: np.ndarray | None = None) -> Plan:
         # A private copy per call: some rules keep the last stroke's state, and requests run
         # concurrently.
         rule = self._rule.model_copy()
         rule.reset()
+        if previous_after is not None and self.rule_uses_history:
+            # The wear-forecast rule reads the last stroke's wear from the state it left after
+            # its previous plan; tbmsim has no public way to hand it the machine's real one.
+            rule._after = np.asarray(previous_after, dtype=np.float64)  # type: ignore[attr-defined]
         plan = rule(life)
         if not isinstance(plan, Plan):
             plan = decode(np.asarray(plan), life.shape[0])
@@ -135,7 +143,7 @@ class Advisor:
         scored = score_plan(life, plan, blocky_broken, config)
         warnings.extend(scored.warnings)
         do_nothing = score_plan(life, Plan(), blocky_broken, config)
-        baseline = score_plan(life, self.rule_plan(life), blocky_broken, config)
+        baseline = score_plan(life, self.rule_plan(life, previous_after), blocky_broken, config)
         source = "model"
         if scored.warnings and not baseline.warnings:
             source = "baseline"

@@ -10,6 +10,7 @@ from app.db.models import Recommendation
 from tbmsim.actions import Plan, apply_plan, decode
 from tbmsim.checkpoint import Checkpoint
 from tbmsim.config import SiteConfig
+from tbmsim.policies import best_rule
 from tbmsim.reward import bearing_failure, reward
 
 
@@ -51,20 +52,28 @@ def test_plan_is_the_sb3_policy_decoded_and_scored_by_tbmsim(client, trained_td3
         assert any("outward" in w for w in body["warnings"])
 
 
-def test_baseline_is_the_threshold_rule_and_every_recommendation_is_stored(client):
+def _rule_plans(*states: list[float]) -> list[Plan]:
+    """What the best rule does, fed these states one stroke after another."""
+    rule = best_rule()
+    rule.reset()
+    return [rule(np.asarray(state)) for state in states]
+
+
+def test_baseline_is_the_best_rule_and_every_recommendation_is_stored(client):
     life = full_life(c7=0.0, c8=0.3, c9=0.7)
     response = client.post(
         "/recommend", json={"cutter_life": life, "tbm_id": "TBM-1", "stroke": 12}
     )
     body = response.json()
     baseline = body["baseline"]
-    # The default rule: a cutter at 0 -> replace every cutter under 0.5.
-    assert baseline["replace"] == [7, 8]
-    assert baseline["move"] == []
+    (expected_plan,) = _rule_plans(life)
+    assert 7 in expected_plan.replace
+    assert baseline["policy"] == best_rule().name
+    assert baseline["replace"] == list(expected_plan.replace)
+    assert baseline["move"] == [{"from": m.source, "to": m.target} for m in expected_plan.moves]
     assert baseline["enter_cutterhead"] is True
-    assert baseline["policy"].startswith("threshold")
-    expected = reward(apply_plan(np.asarray(life), Plan((7, 8))).state, [7, 8], [], False,
-                      SiteConfig())
+    outcome = apply_plan(np.asarray(life), expected_plan)
+    expected = reward(outcome.state, outcome.replaced, outcome.moved, False, SiteConfig())
     assert baseline["estimated_reward"] == pytest.approx(expected)
 
     database = client.app.state.database
@@ -76,7 +85,7 @@ def test_baseline_is_the_threshold_rule_and_every_recommendation_is_stored(clien
         assert row.cutter_life == life
         assert row.replace == body["replace"] and row.move == body["move"]
         assert row.estimated_reward == pytest.approx(body["estimated_reward"])
-        assert row.baseline["replace"] == [7, 8]
+        assert row.baseline["replace"] == baseline["replace"]
         assert row.baseline["recommended_source"] == body["recommended_source"]
         assert row.warnings == body["warnings"]
         assert row.request == {
@@ -148,6 +157,24 @@ def test_worse_than_rule_is_said(client):
     assert body["baseline"]["estimated_reward"] == 1.0
     assert body["recommended_source"] == "baseline"
     assert any("rule-based plan" in w and "more than this plan" in w for w in body["warnings"])
+
+
+def test_baseline_rule_sees_the_machines_last_stroke(client):
+    # Two strokes of one machine, the idle model doing nothing: the rule must plan the second
+    # as if it had seen the first (the wear forecast reads the last stroke's wear).
+    rng = np.random.default_rng(7)
+    first = [float(v) for v in rng.uniform(0.3, 1.0, DEFAULT_N)]
+    wear = np.linspace(0.001, 0.2, DEFAULT_N)
+    second = [float(v) for v in np.clip(np.asarray(first) - wear, 0.0, None)]
+    second[5] = 0.0
+    for state in (first, second):
+        body = client.post(
+            "/recommend", json={"cutter_life": state, "model": "idle", "tbm_id": "W"}
+        ).json()
+    expected = _rule_plans(first, second)[1]
+    assert body["baseline"]["replace"] == list(expected.replace)
+    alone = client.post("/recommend", json={"cutter_life": second, "model": "idle"}).json()
+    assert alone["baseline"]["replace"] == list(_rule_plans(second)[0].replace)
 
 
 def test_history_model_gets_the_previous_state_after_the_plan(client, monkeypatch):

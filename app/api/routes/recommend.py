@@ -94,10 +94,11 @@ def recommend(
     life = check_cutters(
         body.cutter_life, body.blocky_broken, checkpoint.n_cutters, f"model {checkpoint.model_id}"
     )
-    needs_history = "wear_last_stroke" in checkpoint.manifest.observation_features
     with database.writing() as session:
         previous = None
-        if needs_history and body.tbm_id is not None:
+        # The model (wear_last_stroke) or the baseline rule (wear forecast) may read the last
+        # stroke's wear, which needs what this machine's cutters looked like after it.
+        if body.tbm_id is not None:
             previous = crud.previous_life_after(session, body.tbm_id, checkpoint.n_cutters)
         advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
         q_value = advice.q_value
