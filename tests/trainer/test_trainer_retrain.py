@@ -1,0 +1,169 @@
+"""``trainer retrain``: operator feedback from the service's tables into the replay buffer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tbmsim.actions import Plan, apply_plan, encode
+from tbmsim.checkpoint import load_checkpoint
+from tbmsim.reward import bearing_failure, reward
+from trainer import retrain as retrain_module
+from trainer.__main__ import main
+
+models = pytest.importorskip("app.db.models", reason="the service's tables (app/db/models.py)")
+
+
+def _make_database(path: Path, rows: list[tuple[dict, list[dict]]]) -> str:
+    from sqlalchemy import create_engine
+    from sqlalchemy.orm import Session
+
+    url = f"sqlite:///{path}"
+    engine = create_engine(url)
+    models.Base.metadata.create_all(engine)
+    with Session(engine) as session:
+        for recommendation, feedback_rows in rows:
+            rec = models.Recommendation(
+                model_id="parent", algorithm="TD3", estimated_reward=0.5, do_nothing_reward=0.8,
+                q_value=None, baseline={}, warnings=[], request={}, tbm_id="tbm-1",
+                **recommendation,
+            )
+            session.add(rec)
+            session.flush()
+            for feedback in feedback_rows:
+                session.add(models.Feedback(recommendation_id=rec.id, **feedback))
+        session.commit()
+    engine.dispose()
+    return url
+
+
+ACCEPTED = (
+    {"stroke": 3, "cutter_life": [0.5, 0.0, 0.3, 0.2, 0.9], "blocky_broken": [1],
+     "replace": [1], "move": [{"from": 4, "to": 2}]},
+    [{"decision": "accepted", "performed": None, "operator": "op"}],
+)
+MODIFIED = (
+    {"stroke": 4, "cutter_life": [0.5, 0.4, 0.3, 0.2, 0.0], "blocky_broken": [],
+     "replace": [4], "move": []},
+    [
+        {"decision": "modified", "performed": {"replace": [4, 3], "move": []}},
+        {"decision": "rejected", "performed": None},
+        {"decision": "modified", "performed": {"replace": [9], "move": []}},
+        {"decision": "modified", "performed": None},
+    ],
+)
+
+
+@pytest.fixture(scope="module")
+def parent(tmp_path_factory, small_site_file) -> Path:
+    out = tmp_path_factory.mktemp("retrain-models")
+    args = ["train", "--preset", "cpu-td3", "--set", "net_arch=[16]", "--set", "critic_arch=[16]",
+            "--set", "learning_starts=50", "--site", small_site_file, "--timesteps", "200",
+            "--eval-every", "100", "--eval-episodes", "1", "--test-episodes", "0",
+            "--out", str(out), "--model-id", "parent", "--quiet"]
+    assert main(args) == 0
+    return out / "parent"
+
+
+def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
+    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    checkpoint = load_checkpoint(parent)
+    transitions, skipped = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
+    assert [t.decision for t in transitions] == ["accepted", "modified"]
+    assert dict(skipped) == {
+        "rejected": 1,
+        "invalid plan (replace: cutter index 9 is outside 0..4)": 1,
+        "modified without a performed plan": 1,
+    }
+    accepted, modified = transitions
+    plan = Plan.build([1], [(4, 2)])
+    life = np.array(ACCEPTED[0]["cutter_life"])
+    outcome = apply_plan(life, plan)
+    expected = reward(outcome.state, outcome.replaced, outcome.moved,
+                      bearing_failure(outcome.state, [1]), small_site)
+    assert accepted.reward == pytest.approx(expected) == pytest.approx(0.58)
+    np.testing.assert_array_equal(accepted.action, encode(plan, 5))
+    np.testing.assert_array_equal(modified.action, encode(Plan.build([3, 4]), 5))
+    np.testing.assert_allclose(accepted.observation, life.astype(np.float32))
+    # One stroke of wear after the plan: never more life than after the plan, and seeded.
+    assert np.all(accepted.next_observation <= outcome.state.astype(np.float32) + 1e-7)
+    again, _ = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
+    np.testing.assert_array_equal(again[0].next_observation, accepted.next_observation)
+
+
+def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
+    parent, tmp_path, monkeypatch
+):
+    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    seen = {}
+    real_train_agent = retrain_module.train_agent
+
+    def spy(request, seed, folder, model=None, on_evaluation=None):
+        buffer = model.replay_buffer
+        seen["size"] = buffer.size()
+        seen["actions"] = buffer.actions[: buffer.size(), 0].copy()
+        seen["rewards"] = buffer.rewards[: buffer.size(), 0].copy()
+        return real_train_agent(request, seed, folder, model=model, on_evaluation=on_evaluation)
+
+    monkeypatch.setattr(retrain_module, "train_agent", spy)
+    out = tmp_path / "models"
+    args = ["retrain", str(parent), "--feedback", url, "--timesteps", "100", "--eval-every",
+            "100", "--eval-episodes", "1", "--test-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    assert seen["size"] == 2
+    np.testing.assert_array_equal(seen["actions"][0], encode(Plan.build([1], [(4, 2)]), 5))
+    assert seen["rewards"][0] == pytest.approx(0.58)
+    child = load_checkpoint(out / "parent-r1")
+    assert child.manifest.parent_model_id == "parent"
+    assert child.manifest.feedback_rows == 2
+    assert child.manifest.preset["learning_starts"] == 0
+    assert child.manifest.command[3] == "retrain"
+    used = json.loads((out / "parent-r1" / "feedback.json").read_text())
+    assert [row["decision"] for row in used["used"]] == ["accepted", "modified"]
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        ([], "no usable feedback .* \\(no rows\\)"),
+        ([(ACCEPTED[0], [{"decision": "rejected", "performed": None}])],
+         "no usable feedback .* \\(1 rejected\\)"),
+    ],
+)
+def test_retrain_refuses_a_database_without_usable_feedback(parent, tmp_path, capsys, rows,
+                                                            message):
+    import re
+
+    url = _make_database(tmp_path / "feedback.sqlite", rows)
+    out = tmp_path / "models"
+    assert main(["retrain", str(parent), "--feedback", url, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.search(message, err) and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_retrain_refuses_on_policy_agents(tmp_path, small_site_file, capsys):
+    args = ["train", "--preset", "cpu-a2c", "--set", "net_arch=[16]", "--site", small_site_file,
+            "--timesteps", "50", "--eval-every", "50", "--eval-episodes", "1",
+            "--test-episodes", "0", "--out", str(tmp_path), "--model-id", "a2c", "--quiet"]
+    assert main(args) == 0
+    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED])
+    assert main(["retrain", str(tmp_path / "a2c"), "--feedback", url, "--quiet"]) == 2
+    assert "A2C, an on-policy algorithm" in capsys.readouterr().err
+
+
+def test_retrain_refuses_missing_database_and_bad_url(parent, tmp_path, capsys):
+    missing = tmp_path / "absent.sqlite"
+    assert main(["retrain", str(parent), "--feedback", f"sqlite:///{missing}"]) == 2
+    assert f"no SQLite database at {missing}" in capsys.readouterr().err
+    assert not missing.exists()
+    assert main(["retrain", str(parent), "--feedback", "not a url"]) == 2
+    assert "'not a url' is not a database URL" in capsys.readouterr().err
+    empty = tmp_path / "empty.sqlite"
+    empty.write_bytes(b"")
+    assert main(["retrain", str(parent), "--feedback", f"sqlite:///{empty}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot read feedback" in err and len(err.splitlines()) == 1
