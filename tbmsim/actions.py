@@ -211,7 +211,7 @@ def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
         # Chains are short in practice; stop as soon as every pointer reaches its root.
         for _ in range(n):
             jumped = pointer[pointer]
-            if np.array_equal(jumped, pointer):
+            if (jumped == pointer).all():
                 break
             pointer = jumped
         new_state = original[pointer]

@@ -171,7 +171,9 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
             "blocky_broken": broken,
             "replaced": outcome.replaced,
             "moved": moved,
-            "moves": [(i, int(targets[i])) for i in outcome.moved_inward],
+            "moves": list(
+                zip(outcome.moved_inward, targets[outcome.moved_inward].tolist(), strict=True)
+            ),
             "wrong_moved": outcome.moved_wrong,
             "bearing_failure": bool(failed),
             "good_cutters": good,
