@@ -163,8 +163,34 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
 def postgres_url() -> str:
     url = os.environ.get("TBM_TEST_POSTGRES_URL")
     if not url:
-        pytest.skip("TBM_TEST_POSTGRES_URL is not set (CI=true turns this skip into a failure)")
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("CI=true but TBM_TEST_POSTGRES_URL is not set: PostgreSQL tests must run")
+        pytest.skip("TBM_TEST_POSTGRES_URL is not set")
     return url
+
+
+def drop_service_tables(url: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(url)
+    try:
+        with engine.begin() as conn:
+            for table in ("feedback", "recommendations", "alembic_version"):
+                conn.execute(text(f"DROP TABLE IF EXISTS {table} CASCADE"))
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def storage_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """The storage tests run on both backends: a fresh SQLite file, and PostgreSQL emptied."""
+    if request.param == "sqlite":
+        yield sqlite_url(tmp_path)
+        return
+    url = postgres_url()
+    drop_service_tables(url)
+    yield url
+    drop_service_tables(url)
 
 
 def full_life(n: int = DEFAULT_N, **changes: float) -> list[float]:

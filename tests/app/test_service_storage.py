@@ -1,0 +1,187 @@
+"""Storage on SQLite and PostgreSQL: migrations, durability across restarts, concurrent writes.
+
+The PostgreSQL cases run when TBM_TEST_POSTGRES_URL is set (``.ci/run`` sets it) and fail
+under CI=true when it is not.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from conftest import SMALL_N
+from sqlalchemy import inspect, select, text
+from sqlalchemy.exc import IntegrityError
+
+from app.db.models import Base, Feedback, Recommendation
+from app.db.session import Database
+
+
+def _recommendation(**fields) -> Recommendation:
+    values = {
+        "model_id": "m",
+        "algorithm": "TD3",
+        "cutter_life": [1.0, 0.5],
+        "blocky_broken": [],
+        "replace": [],
+        "move": [],
+        "estimated_reward": 1.0,
+        "do_nothing_reward": 1.0,
+        "baseline": {},
+        "warnings": [],
+        "request": {},
+        **fields,
+    }
+    return Recommendation(**values)
+
+
+def test_migration_creates_exactly_the_models_tables(storage_url):
+    database = Database(storage_url)
+    try:
+        database.migrate()
+        database.migrate()  # a second start-up is a no-op
+        tables = set(inspect(database.engine).get_table_names())
+        assert tables == {"recommendations", "feedback", "alembic_version"}
+        with database.engine.connect() as conn:
+            diff = compare_metadata(
+                MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
+            )
+            assert diff == []
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+    finally:
+        database.dispose()
+
+
+def test_rows_round_trip_with_json_and_aware_times(storage_url):
+    database = Database(storage_url)
+    try:
+        database.migrate()
+        with database.writing() as session:
+            rec = _recommendation(
+                tbm_id="T", move=[{"from": 3, "to": 1}], q_value=None, baseline={"a": [1, 2]}
+            )
+            session.add(rec)
+        with database.reading() as session:
+            stored = session.get(Recommendation, rec.id)
+            assert stored.move == [{"from": 3, "to": 1}]
+            assert stored.baseline == {"a": [1, 2]} and stored.q_value is None
+            assert stored.created_at.utcoffset().total_seconds() == 0
+            assert len(stored.id) == 36
+    finally:
+        database.dispose()
+
+
+def test_a_failed_write_changes_nothing(storage_url):
+    database = Database(storage_url)
+    try:
+        database.migrate()
+        with database.writing() as session:
+            session.add(_recommendation(id="kept"))
+        with pytest.raises(IntegrityError), database.writing() as session:
+            session.add(_recommendation(id="rolled-back"))
+            session.add(Feedback(recommendation_id="no-such", decision="accepted"))
+        with pytest.raises(IntegrityError), database.writing() as session:
+            session.add(Feedback(recommendation_id="kept", decision="perhaps"))
+        with database.reading() as session:
+            assert session.scalars(select(Recommendation.id)).all() == ["kept"]
+            assert session.scalars(select(Feedback)).all() == []
+    finally:
+        database.dispose()
+
+
+def test_feedback_survives_a_restart(make_client, storage_url):
+    first = make_client(database_url=storage_url)
+    rec = first.post(
+        "/recommend", json={"cutter_life": [0.5] * SMALL_N, "model": "small-idle", "tbm_id": "R"}
+    ).json()["recommendation_id"]
+    created = first.post(
+        "/feedback", json={"recommendation_id": rec, "decision": "rejected", "comment": "later"}
+    ).json()
+    first.__exit__(None, None, None)  # shut down: the engine is disposed
+
+    second = make_client(database_url=storage_url)
+    page = second.get("/feedback").json()
+    assert page["total"] == 1
+    assert page["items"][0] == created
+    exported = second.get("/feedback/export").text
+    assert rec in exported
+
+
+def test_sqlite_is_durable_on_commit(tmp_path):
+    url = f"sqlite:///{tmp_path}/durable.sqlite"
+    database = Database(url)
+    try:
+        database.migrate()
+        with database.engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+            assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 10_000
+            assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        with database.writing() as session:
+            session.add(_recommendation(id="committed"))
+        # Another connection, as another process would open it, sees the committed row at once.
+        raw = sqlite3.connect(tmp_path / "durable.sqlite")
+        try:
+            assert raw.execute("SELECT id FROM recommendations").fetchall() == [("committed",)]
+        finally:
+            raw.close()
+    finally:
+        database.dispose()
+
+
+def test_sqlite_folder_is_created(tmp_path):
+    database = Database(f"sqlite:///{tmp_path}/deep/er/service.sqlite")
+    try:
+        database.migrate()
+        assert (tmp_path / "deep" / "er" / "service.sqlite").is_file()
+    finally:
+        database.dispose()
+
+
+def test_concurrent_feedback_writes_lose_nothing(make_client, storage_url):
+    client = make_client(database_url=storage_url)
+    recs = [
+        client.post(
+            "/recommend", json={"cutter_life": [0.5] * SMALL_N, "model": "small-replace"}
+        ).json()["recommendation_id"]
+        for _ in range(4)
+    ]
+    threads, per_thread = 8, 25
+
+    def write(worker: int) -> list[int]:
+        statuses = []
+        for i in range(per_thread):
+            response = client.post(
+                "/feedback",
+                json={
+                    "recommendation_id": recs[(worker + i) % len(recs)],
+                    "decision": "accepted",
+                    "operator": f"w{worker}",
+                    "comment": str(i),
+                },
+            )
+            statuses.append(response.status_code)
+        return statuses
+
+    def recommend(worker: int) -> list[int]:
+        return [
+            client.post(
+                "/recommend",
+                json={"cutter_life": [0.5] * SMALL_N, "model": "small-idle", "tbm_id": "C"},
+            ).status_code
+            for _ in range(10)
+        ]
+
+    with ThreadPoolExecutor(max_workers=threads + 2) as pool:
+        writes = list(pool.map(write, range(threads)))
+        reads = list(pool.map(recommend, range(2)))
+    assert all(code == 201 for codes in writes for code in codes)
+    assert all(code == 200 for codes in reads for code in codes)
+    page = client.get("/feedback", params={"limit": 500}).json()
+    assert page["total"] == threads * per_thread
+    seen = {(item["operator"], item["comment"]) for item in page["items"]}
+    assert seen == {(f"w{w}", str(i)) for w in range(threads) for i in range(per_thread)}
+    assert len({item["id"] for item in page["items"]}) == threads * per_thread
