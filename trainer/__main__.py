@@ -132,6 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
                          help="parent folder of the new run folder (default models/)")
     retrain.add_argument("--model-id", help="new model id (default PARENT-rN)")
     retrain.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
+
+    from trainer.report.cli import add_report_parser
+
+    add_report_parser(sub)
     return parser
 
 
@@ -294,10 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     from tbmsim.checkpoint import CheckpointError
     from tbmsim.config import ConfigError
     from trainer.presets import PresetError
+    from trainer.report.cli import run_report
     from trainer.training import TrainerError
 
     handlers = {"train": _run_train, "evaluate": _run_evaluate, "optimize": _run_optimize,
-                "retrain": _run_retrain}
+                "retrain": _run_retrain, "report": run_report}
     try:
         return handlers[args.command](args, argv)
     except (CheckpointError, ConfigError, PresetError, TrainerError) as err:

@@ -145,8 +145,15 @@ def action_map(
     fig, axes = plt.subplots(2, 2, figsize=(11, 9.5))
     name = "t-SNE" if method == "tsne" else "UMAP"
     for ax, (column, label, cmap) in zip(axes.flat, panels, strict=True):
+        if column in ("replaced", "moved"):
+            # Counts start at 0 so that "no change" has the same colour in every map.
+            limits = {"vmin": 0, "vmax": max(1, int(table[column].max()))}
+        elif column == "reward":
+            limits = {"vmin": -1, "vmax": 1}
+        else:
+            limits = {"vmin": 0, "vmax": 1}
         points = ax.scatter(table["x"], table["y"], c=table[column], cmap=cmap, s=9,
-                            linewidths=0)
+                            linewidths=0, **limits)
         fig.colorbar(points, ax=ax, label=label)
         ax.set_xlabel(f"{name} dimension 1 [-]")
         ax.set_ylabel(f"{name} dimension 2 [-]")
