@@ -10,21 +10,24 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 import torch
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CollectorRegistry
 from prometheus_fastapi_instrumentator import Instrumentator
 
 from app.api import errors
-from app.api.routes import feedback, health, models, recommend
+from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core.config import Settings, get_settings
 from app.db.session import Database
 from app.services.advisor import Advisor
 from app.services.registry import ModelRegistry
 
 log = logging.getLogger("app")
+STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 DESCRIPTION = """Decision support for changing disc cutters on a TBM (TunnRL-CC).
 
@@ -94,8 +97,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["GET", "POST"],
             allow_headers=["Content-Type", "X-API-Key"],
         )
-    for module in (recommend, feedback, models, health):
+    for module in (recommend, feedback, models, health, history, pages):
         app.include_router(module.router)
+    # The operator page's own CSS and ES modules; nothing is fetched from elsewhere.
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     # A registry per app: two apps in one process must not register the same metrics twice.
     Instrumentator(registry=CollectorRegistry(), excluded_handlers=["/metrics"]).instrument(
         app

@@ -1,0 +1,190 @@
+"""The operator's pages: the advisor at ``/``, the history and the models views.
+
+Pages are rendered on the server from what the service already holds (models, stored
+recommendations); the advisor's interaction (recommend, what-if, feedback) runs in the browser
+against the JSON API through the plain ES modules under ``app/static/js``.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import HTMLResponse
+from fastapi.templating import Jinja2Templates
+
+from app.api.deps import DatabaseDep, RegistryDep, SettingsDep
+from app.api.routes import history
+from app.services.registry import ModelSet
+
+router = APIRouter(include_in_schema=False)
+
+TEMPLATES = Jinja2Templates(directory=Path(__file__).resolve().parents[2] / "templates")
+HISTORY_MACHINES = 20
+HISTORY_ROWS = 10
+CHART_POINTS = 200
+
+# Life colour scale, shared with app/static/js/cutterhead.js: red (worn) to green (new); a
+# broken cutter (life 0) gets its own dark colour so it never reads as "almost worn".
+LIFE_STOPS = (
+    (0.0, (215, 48, 31)),
+    (0.25, (252, 141, 89)),
+    (0.5, (254, 224, 139)),
+    (0.75, (145, 207, 96)),
+    (1.0, (26, 152, 80)),
+)
+BROKEN_COLOUR = "#3b0b0b"
+
+
+def life_colour(life: float) -> str:
+    if life <= 0:
+        return BROKEN_COLOUR
+    life = min(life, 1.0)
+    for (lo, c_lo), (hi, c_hi) in zip(LIFE_STOPS, LIFE_STOPS[1:], strict=False):
+        if life <= hi:
+            f = (life - lo) / (hi - lo)
+            rgb = (round(a + (b - a) * f) for a, b in zip(c_lo, c_hi, strict=True))
+            return "#{:02x}{:02x}{:02x}".format(*rgb)
+    return "#{:02x}{:02x}{:02x}".format(*LIFE_STOPS[-1][1])
+
+
+def _model_rows(current: ModelSet) -> list[dict[str, Any]]:
+    rows = []
+    for model_id, checkpoint in sorted(current.models.items()):
+        site = checkpoint.site_config
+        rows.append(
+            {
+                "id": model_id,
+                "algorithm": checkpoint.algorithm,
+                "n_cutters": checkpoint.n_cutters,
+                "active": model_id == current.active_id,
+                "diameter": site.cutterhead_diameter,
+                "track_spacing": site.track_spacing,
+                "min_good": site.min_good_cutters,
+                "manifest": checkpoint.manifest.model_dump(mode="json"),
+            }
+        )
+    return rows
+
+
+@router.get("/", response_class=HTMLResponse)
+def advisor_page(
+    request: Request, registry: RegistryDep, database: DatabaseDep, settings: SettingsDep
+) -> HTMLResponse:
+    current = registry.current
+    models = _model_rows(current)
+    with database.reading() as session:
+        machines = history.tbm_summaries(session)
+    page_models = [{k: v for k, v in m.items() if k != "manifest"} for m in models]
+    return TEMPLATES.TemplateResponse(
+        request,
+        "advisor.html",
+        {
+            "page": "advisor",
+            "models": page_models,
+            "active_model": current.active_id,
+            "machines": machines,
+            "api_key_required": settings.api_key is not None,
+        },
+    )
+
+
+def _heatmap(series: history.LifeSeries) -> dict[str, Any]:
+    """Cells of the life-per-position chart: one column per stroke, one row per cutter."""
+    points = series.points
+    n = series.n_cutters
+    width, left, top, row_h = 900.0, 56.0, 12.0, 12.0
+    col_w = (width - left - 8) / max(len(points), 1)
+    cells = []
+    for k, point in enumerate(points):
+        label = f"stroke {point.stroke}" if point.stroke is not None else f"state {k + 1}"
+        for i, value in enumerate(point.cutter_life):
+            cells.append(
+                {
+                    "x": round(left + k * col_w, 2),
+                    # The outermost cutter on top, as on the drawn cutterhead's radius.
+                    "y": round(top + (n - 1 - i) * row_h, 2),
+                    "w": round(col_w + 0.02, 2),
+                    "h": row_h,
+                    "fill": life_colour(value),
+                    "title": f"{label}, cutter {i}: life {value:.2f}",
+                }
+            )
+    step = max(1, math.ceil(n / 10))
+    y_ticks = [
+        {"i": i, "y": top + (n - 1 - i) * row_h + row_h * 0.75} for i in range(0, n, step)
+    ]
+    x_step = max(1, math.ceil(len(points) / 8))
+    x_ticks = [
+        {
+            "x": left + (k + 0.5) * col_w,
+            "label": str(p.stroke) if p.stroke is not None else f"#{k + 1}",
+        }
+        for k, p in enumerate(points)
+        if k % x_step == 0
+    ]
+    height = top + n * row_h
+    return {
+        "width": width,
+        "height": height + 40,
+        "plot_bottom": height,
+        "left": left,
+        "cells": cells,
+        "y_ticks": y_ticks,
+        "x_ticks": x_ticks,
+        "count": len(points),
+    }
+
+
+@router.get("/ui/history", response_class=HTMLResponse)
+def history_page(
+    request: Request,
+    database: DatabaseDep,
+    tbm_id: Annotated[str | None, Query(max_length=128)] = None,
+) -> HTMLResponse:
+    with database.reading() as session:
+        machines = history.tbm_summaries(session)
+        selected = tbm_id or (machines[0].tbm_id if machines else None)
+        groups = [
+            {
+                "tbm_id": m.tbm_id,
+                "rows": history.recent_recommendations(session, m.tbm_id, HISTORY_ROWS),
+            }
+            for m in machines[:HISTORY_MACHINES]
+        ]
+        untagged = history.recent_recommendations(session, None, HISTORY_ROWS, untagged=True)
+        if untagged:
+            groups.append({"tbm_id": None, "rows": untagged})
+        series = (
+            history.life_series(session, selected, CHART_POINTS) if selected is not None else None
+        )
+    return TEMPLATES.TemplateResponse(
+        request,
+        "history.html",
+        {
+            "page": "history",
+            "machines": machines,
+            "selected": selected,
+            "groups": groups,
+            "chart": _heatmap(series) if series is not None and series.points else None,
+            "legend": [{"life": v / 4, "fill": life_colour(v / 4)} for v in range(5)],
+            "broken_colour": BROKEN_COLOUR,
+        },
+    )
+
+
+@router.get("/ui/models", response_class=HTMLResponse)
+def models_page(request: Request, registry: RegistryDep) -> HTMLResponse:
+    current = registry.current
+    return TEMPLATES.TemplateResponse(
+        request,
+        "models.html",
+        {
+            "page": "models",
+            "models": _model_rows(current),
+            "active_model": current.active_id,
+            "errors": sorted(current.errors.items()),
+        },
+    )

@@ -1,0 +1,459 @@
+// The advisor view: state in, recommendation drawn, the operator's plan scored on every change
+// (POST /evaluate, no reload), feedback recorded (POST /feedback).
+
+import { ApiError, request, storeKey, storedKey } from "./api.js";
+import { drawCutterhead, layout } from "./cutterhead.js";
+
+const $ = (id) => document.getElementById(id);
+const pageData = JSON.parse($("page-data").textContent);
+const models = new Map(pageData.models.map((m) => [m.id, m]));
+
+const state = {
+  model: null, // the model row the shown recommendation came from
+  geometry: null,
+  life: [],
+  blocky: [],
+  rec: null, // the recommendation the feedback will refer to
+  modelTargets: [],
+  ruleTargets: [],
+  targets: [],
+  after: null, // life after the operator's plan, from the last what-if
+  selected: -1,
+  showAfter: false,
+  evalSeq: 0,
+};
+
+// ---------------------------------------------------------------- messages
+
+function showError(message) {
+  const box = $("error");
+  box.textContent = message;
+  box.hidden = false;
+  box.scrollIntoView({ block: "nearest" });
+}
+
+function clearError() {
+  $("error").hidden = true;
+  $("error").textContent = "";
+}
+
+function showNotice(message) {
+  $("notice").textContent = message;
+  $("notice").hidden = !message;
+}
+
+function fmt(value, digits = 3) {
+  return value === null || value === undefined ? "-" : Number(value).toFixed(digits);
+}
+
+// ---------------------------------------------------------------- input
+
+function parseLife(text) {
+  const parts = text.split(/[\s,;]+/).filter(Boolean);
+  if (!parts.length) throw new Error("Enter the cutter life values (or load a TBM's latest state).");
+  return parts.map((p, i) => {
+    const v = Number(p);
+    if (!Number.isFinite(v)) throw new Error(`Cutter ${i}: "${p}" is not a number.`);
+    if (v < 0 || v > 1) throw new Error(`Cutter ${i}: life ${p} is outside 0 to 1.`);
+    return v;
+  });
+}
+
+function parseIndices(text, n) {
+  const parts = text.split(/[\s,;]+/).filter(Boolean);
+  const seen = new Set();
+  return parts.map((p) => {
+    const v = Number(p);
+    if (!Number.isInteger(v) || v < 0 || v >= n) {
+      throw new Error(`Blocky-broken cutters: "${p}" is not a cutter index from 0 to ${n - 1}.`);
+    }
+    if (seen.has(v)) throw new Error(`Blocky-broken cutters: cutter ${v} is listed twice.`);
+    seen.add(v);
+    return v;
+  });
+}
+
+function selectedModel() {
+  return models.get($("model").value) || null;
+}
+
+function updateCount() {
+  const model = selectedModel();
+  const parts = $("cutter-life").value.split(/[\s,;]+/).filter(Boolean);
+  const want = model ? ` of ${model.n_cutters} for ${model.id}` : "";
+  $("life-count").textContent = parts.length ? `${parts.length} values${want}` : "";
+}
+
+// ---------------------------------------------------------------- plan
+
+function targetsOf(n, replace, moves) {
+  const t = new Array(n).fill(-1);
+  for (const i of replace) t[i] = i;
+  for (const m of moves) t[m.from] = m.to;
+  return t;
+}
+
+function planOf(targets) {
+  const replace = [];
+  const move = [];
+  targets.forEach((t, i) => {
+    if (t === i) replace.push(i);
+    else if (t >= 0) move.push({ from: i, to: t });
+  });
+  return { replace, move };
+}
+
+const same = (a, b) => a.length === b.length && a.every((v, i) => v === b[i]);
+
+function describePlan(targets) {
+  const items = [];
+  targets.forEach((t, i) => {
+    if (t === i) items.push(`Replace cutter ${i}`);
+    else if (t >= 0) items.push(`Move cutter ${i} to position ${t}, new cutter at ${i}`);
+  });
+  return items;
+}
+
+// ---------------------------------------------------------------- drawing
+
+function redraw() {
+  if (!state.geometry) return;
+  const showAfter = state.showAfter && state.after;
+  drawCutterhead($("cutterhead"), {
+    geometry: state.geometry,
+    life: showAfter ? state.after : state.life,
+    blocky: showAfter ? [] : state.blocky,
+    targets: state.targets,
+    selected: state.selected,
+    showPlan: !showAfter,
+    onSelect: selectCutter,
+  });
+  $("show-now").setAttribute("aria-pressed", String(!showAfter));
+  $("show-after").setAttribute("aria-pressed", String(Boolean(showAfter)));
+
+  const list = $("plan-list");
+  list.replaceChildren();
+  const items = describePlan(state.targets);
+  for (const text of items.length ? items : ["Do nothing this stroke"]) {
+    const li = document.createElement("li");
+    li.textContent = text;
+    list.appendChild(li);
+  }
+  const edited = !same(state.targets, state.modelTargets);
+  $("accept-btn").disabled = edited;
+  $("modified-btn").disabled = !edited;
+  $("feedback-hint").textContent = edited
+    ? "Your plan differs from the model's: submit it, or go back to the model's plan to accept."
+    : "Change the plan on the drawing to submit your own.";
+  renderPanel();
+}
+
+function renderPanel() {
+  const i = state.selected;
+  const body = $("cutter-panel-body");
+  if (i < 0) {
+    body.hidden = true;
+    $("cutter-panel-hint").hidden = false;
+    return;
+  }
+  body.hidden = false;
+  $("cutter-panel-hint").hidden = true;
+  const p = state.geometry.positions[i];
+  const t = state.targets[i];
+  const now = t === -1 ? "leave" : t === i ? "replace" : `move to ${t}`;
+  $("cutter-panel-title").textContent =
+    `Cutter ${i} (r = ${p.radius.toFixed(2)} m, life ${state.life[i].toFixed(2)}): ${now}`;
+  const select = $("move-target");
+  select.replaceChildren();
+  for (let j = i - 1; j >= 0; j--) {
+    const option = document.createElement("option");
+    option.value = String(j);
+    option.textContent = `${j} (life ${state.life[j].toFixed(2)})`;
+    if (t === j) option.selected = true;
+    select.appendChild(option);
+  }
+  select.disabled = i === 0;
+  body.querySelector('[data-action="move"]').disabled = i === 0;
+}
+
+function selectCutter(i) {
+  state.selected = state.selected === i ? -1 : i;
+  redraw();
+  if (state.selected >= 0) $("cutter-panel").scrollIntoView({ block: "nearest" });
+}
+
+function setTarget(i, target) {
+  if (state.targets[i] === target) return;
+  state.targets = state.targets.slice();
+  state.targets[i] = target;
+  redraw();
+  whatIf();
+}
+
+function setPlan(targets) {
+  state.targets = targets.slice();
+  state.selected = -1;
+  redraw();
+  whatIf();
+}
+
+// ---------------------------------------------------------------- API
+
+function showScores(result) {
+  $("reward-whatif").textContent = fmt(result.estimated_reward);
+  $("good-after").textContent = `${result.good_cutters_after} of ${state.life.length}`;
+  const warnings = $("warnings");
+  warnings.replaceChildren();
+  const all = [...result.warnings];
+  if (state.rec && same(state.targets, state.modelTargets)) {
+    for (const w of state.rec.warnings) if (!all.includes(w)) all.push(w);
+  }
+  for (const w of all.length ? all : ["none"]) {
+    const li = document.createElement("li");
+    li.textContent = w;
+    if (w === "none") li.className = "muted";
+    warnings.appendChild(li);
+  }
+}
+
+async function whatIf() {
+  const seq = ++state.evalSeq;
+  $("reward-whatif").textContent = "...";
+  $("whatif-error").hidden = true;
+  const plan = planOf(state.targets);
+  try {
+    const result = await request("POST", "/evaluate", {
+      cutter_life: state.life,
+      blocky_broken: state.blocky,
+      model: state.model.id,
+      ...plan,
+    });
+    if (seq !== state.evalSeq) return; // a newer change is on its way
+    state.after = result.cutter_life_after;
+    showScores(result);
+    if (state.showAfter) redraw();
+  } catch (err) {
+    if (seq !== state.evalSeq) return;
+    $("reward-whatif").textContent = "-";
+    $("whatif-error").textContent = err.message;
+    $("whatif-error").hidden = false;
+  }
+}
+
+function showRecommendation(rec, model, life, blocky) {
+  state.rec = rec;
+  state.model = model;
+  state.geometry = layout(model.n_cutters, model.diameter, model.track_spacing);
+  state.life = life;
+  state.blocky = blocky;
+  state.modelTargets = targetsOf(life.length, rec.replace, rec.move);
+  state.ruleTargets = targetsOf(life.length, rec.baseline.replace, rec.baseline.move);
+  state.targets = state.modelTargets.slice();
+  state.selected = -1;
+  state.after = rec.cutter_life_after || null;
+  state.showAfter = false;
+
+  const when = new Date(rec.created_at).toLocaleString();
+  const where = rec.tbm_id ? `TBM ${rec.tbm_id}` : "no TBM id";
+  const stroke = rec.stroke !== null && rec.stroke !== undefined ? `, stroke ${rec.stroke}` : "";
+  $("rec-meta").textContent = `${model.id} (${model.algorithm}), ${where}${stroke}, ${when}`;
+  $("reward-model").textContent = fmt(rec.estimated_reward);
+  $("reward-nothing").textContent = fmt(rec.do_nothing_reward);
+  $("reward-rule").textContent = fmt(rec.baseline.estimated_reward);
+  $("rule-name").textContent = rec.baseline.policy ? `(${rec.baseline.policy})` : "";
+  $("q-value").textContent = rec.q_value === null ? "no critic" : fmt(rec.q_value);
+  const advisesRule = rec.recommended_source === "baseline";
+  $("advice-note").hidden = !advisesRule;
+  $("advice-note").textContent = advisesRule
+    ? "The service advises the rule-based plan here (the model's plan is unsafe or scores below it): see the warnings."
+    : "";
+  $("feedback-status").hidden = true;
+  $("result").hidden = false;
+  redraw();
+  whatIf();
+}
+
+async function recommend(ev) {
+  ev.preventDefault();
+  clearError();
+  showNotice("");
+  const model = selectedModel();
+  if (!model) {
+    showError("No model is loaded, so there is nothing to recommend with.");
+    return;
+  }
+  let life;
+  let blocky;
+  try {
+    life = parseLife($("cutter-life").value);
+    if (life.length !== model.n_cutters) {
+      throw new Error(
+        `Model ${model.id} has ${model.n_cutters} cutters, but ${life.length} life values were entered.`,
+      );
+    }
+    blocky = parseIndices($("blocky-broken").value, model.n_cutters);
+  } catch (err) {
+    showError(err.message);
+    return;
+  }
+  const body = { cutter_life: life, blocky_broken: blocky, model: model.id };
+  const tbm = $("tbm-id").value.trim();
+  if (tbm) body.tbm_id = tbm;
+  const stroke = $("stroke").value.trim();
+  if (stroke) {
+    const s = Number(stroke);
+    if (!Number.isInteger(s) || s < 0) {
+      showError(`Stroke "${stroke}" is not a whole number of 0 or more.`);
+      return;
+    }
+    body.stroke = s;
+  }
+  const button = $("recommend-btn");
+  button.disabled = true;
+  try {
+    const rec = await request("POST", "/recommend", body);
+    showRecommendation(rec, model, life, blocky);
+  } catch (err) {
+    showError(err instanceof ApiError ? err.message : `Unexpected problem: ${err.message}`);
+  } finally {
+    button.disabled = false;
+  }
+}
+
+async function loadLatest() {
+  clearError();
+  const tbm = $("tbm-id").value.trim();
+  if (!tbm) {
+    showError("Enter or pick a TBM id to load its latest state.");
+    return;
+  }
+  try {
+    const rec = await request("GET", `/history/latest?tbm_id=${encodeURIComponent(tbm)}`);
+    $("cutter-life").value = rec.cutter_life.map((v) => Number(v.toFixed(4))).join(", ");
+    $("blocky-broken").value = rec.blocky_broken.join(", ");
+    $("stroke").value = rec.stroke ?? "";
+    updateCount();
+    const model = models.get(rec.model_id);
+    if (!model) {
+      showNotice(
+        `Loaded TBM ${tbm}'s state; the model that advised it (${rec.model_id}) is no longer loaded: press Recommend for a new plan.`,
+      );
+      return;
+    }
+    $("model").value = model.id;
+    // Show the stored recommendation itself, so feedback refers to what the machine was told.
+    showRecommendation(
+      {
+        ...rec,
+        model: { id: rec.model_id, algorithm: rec.algorithm },
+        baseline: rec.baseline,
+        recommended_source: rec.baseline.recommended_source || "model",
+      },
+      model,
+      rec.cutter_life,
+      rec.blocky_broken,
+    );
+    const given = rec.feedback.length
+      ? ` Feedback already given: ${rec.feedback.map((f) => f.decision).join(", ")}.`
+      : "";
+    showNotice(`Showing TBM ${tbm}'s latest recommendation (${rec.recommendation_id.slice(0, 8)}).${given}`);
+  } catch (err) {
+    showError(err.message);
+  }
+}
+
+function askKey() {
+  const dialog = $("key-dialog");
+  const input = $("key-dialog-input");
+  input.value = "";
+  return new Promise((resolve) => {
+    dialog.addEventListener(
+      "close",
+      () => resolve(dialog.returnValue === "ok" && input.value ? input.value : null),
+      { once: true },
+    );
+    dialog.showModal();
+  });
+}
+
+async function sendFeedback(decision) {
+  clearError();
+  if (!state.rec) return;
+  const body = { recommendation_id: state.rec.recommendation_id, decision };
+  if (decision === "modified") body.performed = planOf(state.targets);
+  const operator = $("operator").value.trim();
+  const comment = $("feedback-comment").value.trim();
+  if (operator) body.operator = operator;
+  if (comment) body.comment = comment;
+  const keyField = $("api-key");
+  if (keyField && keyField.value) storeKey(keyField.value);
+  if (pageData.api_key_required && !storedKey()) {
+    const key = await askKey();
+    if (!key) {
+      showError("Feedback not sent: this service needs an API key.");
+      return;
+    }
+    storeKey(key);
+  }
+  const buttons = ["accept-btn", "reject-btn", "modified-btn"].map($);
+  buttons.forEach((b) => { b.dataset.wasDisabled = String(b.disabled); b.disabled = true; });
+  try {
+    let saved;
+    try {
+      saved = await request("POST", "/feedback", body, { withKey: true });
+    } catch (err) {
+      if (!(err instanceof ApiError) || err.status !== 401) throw err;
+      storeKey("");
+      const key = await askKey();
+      if (!key) throw err;
+      storeKey(key);
+      if (keyField) keyField.value = key;
+      saved = await request("POST", "/feedback", body, { withKey: true });
+    }
+    const words = { accepted: "accepted", rejected: "rejected", modified: "your plan submitted" };
+    const status = $("feedback-status");
+    status.textContent =
+      `Feedback recorded (#${saved.id}): ${words[saved.decision]} for recommendation ` +
+      `${saved.recommendation_id.slice(0, 8)}${saved.tbm_id ? ` on TBM ${saved.tbm_id}` : ""}.`;
+    status.hidden = false;
+    $("feedback-comment").value = "";
+  } catch (err) {
+    showError(`Feedback not recorded. ${err.message}`);
+  } finally {
+    buttons.forEach((b) => { b.disabled = b.dataset.wasDisabled === "true"; });
+  }
+}
+
+// ---------------------------------------------------------------- wiring
+
+$("state-form").addEventListener("submit", recommend);
+$("cutter-life").addEventListener("input", updateCount);
+$("model").addEventListener("change", updateCount);
+$("load-latest-btn").addEventListener("click", loadLatest);
+$("fill-new-btn").addEventListener("click", () => {
+  const model = selectedModel();
+  if (!model) return;
+  $("cutter-life").value = new Array(model.n_cutters).fill("1").join(", ");
+  updateCount();
+});
+$("show-now").addEventListener("click", () => { state.showAfter = false; redraw(); });
+$("show-after").addEventListener("click", () => { state.showAfter = true; redraw(); });
+$("reset-plan-btn").addEventListener("click", () => setPlan(state.modelTargets));
+$("rule-plan-btn").addEventListener("click", () => setPlan(state.ruleTargets));
+$("clear-plan-btn").addEventListener("click", () => setPlan(new Array(state.life.length).fill(-1)));
+$("cutter-panel-body").addEventListener("click", (ev) => {
+  const button = ev.target.closest("button[data-action]");
+  if (!button || state.selected < 0) return;
+  const i = state.selected;
+  const action = button.dataset.action;
+  if (action === "leave") setTarget(i, -1);
+  else if (action === "replace") setTarget(i, i);
+  else if (action === "move" && $("move-target").value !== "") setTarget(i, Number($("move-target").value));
+});
+$("accept-btn").addEventListener("click", () => sendFeedback("accepted"));
+$("reject-btn").addEventListener("click", () => sendFeedback("rejected"));
+$("modified-btn").addEventListener("click", () => sendFeedback("modified"));
+const keyField = $("api-key");
+if (keyField) keyField.value = storedKey();
+updateCount();
+document.body.dataset.ready = "true";
