@@ -1,12 +1,14 @@
-# Table B1's settings on a network that trains on 2 CPU cores (about 50 env steps/s):
-# [256, 256] tanh, one gradient step per env step, a little exploration noise.
+# Table B1's settings on a network that trains on 2 shared CPU cores: [64, 64] tanh, one
+# gradient step per env step, a little exploration noise. [256, 256] ran at only 14-28 env
+# steps/s on the shared cores (about 30k steps in 40 minutes) and makes a 6 MB checkpoint;
+# [64, 64] costs a quarter of that per step and its checkpoint is about 1.4 MB.
 algorithm: TD3
-description: "Table B1 on a [256, 256] network, 1 gradient step per step: 2 CPU cores, < 1 hour"
+description: "Table B1 on a [64, 64] network, 1 gradient step per step: 2 CPU cores, < 1 hour"
 timesteps: 100000
 eval_every: 10000
 eval_episodes: 5
-net_arch: [256, 256]
-critic_arch: [256, 256]
+net_arch: [64, 64]
+critic_arch: [64, 64]
 activation: tanh
 learning_rate: 3.0e-04
 lr_schedule: linear
