@@ -10,8 +10,10 @@ from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request, status
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.schemas import ErrorMessage
 
@@ -63,5 +65,20 @@ async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def on_http_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == status.HTTP_400_BAD_REQUEST:
+        # FastAPI answers a body it cannot decode at all (not UTF-8, say) with an undocumented
+        # 400; to the client it is the same mistake as malformed JSON.
+        message = "request body cannot be decoded"
+        detail = [{"loc": ["body"], "msg": message, "type": "json_invalid"}]
+        return JSONResponse(
+            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+            content={"detail": detail, "message": f"body: {message}"},
+        )
+    return await http_exception_handler(request, exc)
+
+
 def install(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)

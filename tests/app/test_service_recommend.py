@@ -294,3 +294,11 @@ def test_nothing_is_stored_for_a_refused_request(client):
     client.post("/recommend", json={"cutter_life": full_life(), "model": "nope"})
     with client.app.state.database.reading() as session:
         assert session.query(Recommendation).count() == 0
+
+
+def test_a_body_that_is_not_utf8_is_422_not_400(client):
+    response = client.post(
+        "/recommend", content=b"\r\x4e\xb1\xfe", headers={"content-type": "application/json"}
+    )
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body"]

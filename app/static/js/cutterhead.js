@@ -122,7 +122,7 @@ export function drawCutterhead(svg, { geometry, life, blocky, targets, selected,
     if (value > 0) {
       const text = el("text", {
         x: p.x, y: p.y, class: "cutter-life", "font-size": (marker * 0.78).toFixed(1),
-        fill: value > 0.3 && value < 0.85 ? "#111" : "#fff",
+        fill: value >= 0.12 && value < 0.88 ? "#111" : "#fff",
       }, g);
       text.textContent = String(Math.round(value * 100));
     } else {
