@@ -1,0 +1,66 @@
+"""Fixtures of the operator page's tests: a tiny models folder (see web_support), an app on a
+fresh SQLite file per test for TestClient, and a real uvicorn plus headless Chromium for the
+end-to-end tests (skipped, with the reason, when Chromium or playwright is missing)."""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+from fastapi.testclient import TestClient
+from web_support import CHROMIUM, CHROMIUM_ARGS, build_models
+
+from app.core.config import Settings
+from app.main import create_app
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def web_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_models(tmp_path_factory.mktemp("web-models"))
+
+
+@pytest.fixture
+def make_page_client(web_models: Path, tmp_path: Path) -> Iterator:
+    clients: list[TestClient] = []
+
+    def start(**overrides) -> TestClient:
+        values = {
+            "models_dir": web_models,
+            "database_url": f"sqlite:///{tmp_path / 'web.sqlite'}",
+            **overrides,
+        }
+        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield start
+    for client in reversed(clients):
+        client.__exit__(None, None, None)
+
+
+@pytest.fixture
+def page_client(make_page_client) -> TestClient:
+    return make_page_client()
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    """A headless Chromium (Debian's) driven by playwright; one per test module."""
+    if importlib.util.find_spec("playwright") is None:
+        pytest.skip("the playwright Python package is not installed (pip install playwright)")
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()

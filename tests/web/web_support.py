@@ -1,0 +1,164 @@
+"""A tiny models folder and a real uvicorn on loopback, for the page's tests and screenshot.
+
+The checkpoints follow tests/app/conftest.py: SB3 TD3 agents whose actor ignores its input and
+always proposes the same plan, so what the page must draw is known in advance.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import TD3
+
+from tbmsim.checkpoint import save_checkpoint
+from tbmsim.config import SiteConfig
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_N = SiteConfig().n_cutters
+# The plan of the "fixed" model: replace cutter 40, move 30 -> 12 and 22 -> 5.
+FIXED_TARGETS = {40: 40, 30: 12, 22: 5}
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+class _Spaces(gym.Env):
+    def __init__(self, n: int) -> None:
+        self.observation_space = gym.spaces.Box(0.0, 1.0, (n,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n * n,), dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
+        return np.ones(self.observation_space.shape, dtype=np.float32), {}
+
+    def step(self, action):  # pragma: no cover - never stepped
+        raise NotImplementedError
+
+
+def _fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
+    model = TD3("MlpPolicy", _Spaces(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    last = model.policy.actor.mu[-2]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(-5.0)
+        for cutter, target in targets.items():
+            last.bias[cutter * n + target] = 5.0
+    return model
+
+
+def _manifest_fields(model_id: str) -> dict:
+    return {
+        "model_id": model_id,
+        "net_arch": [16],
+        "activation": "relu",
+        "site_config": SiteConfig().model_dump(),
+        "preset": {"algorithm": "TD3", "net_arch": [16]},
+        "preset_name": "test-tiny",
+        "seeds": [0],
+        "timesteps": 200,
+        "validation": {"mean_reward": 812.5, "episodes": 3},
+    }
+
+
+# Shaped like trainer.evaluate.evaluate_checkpoint's output; the numbers are made up for the
+# models view and say nothing about these tiny agents.
+EVALUATION = {
+    "seed": 3000000,
+    "episodes": 3,
+    "strokes_per_episode": 1000,
+    "evaluated_at": "2026-12-12T10:00:00+00:00",
+    "model": {"policy": "fixed (TD3)", "mean_reward": 901.25, "std_reward": 4.0,
+              "min_reward": 897.0, "replaced_per_stroke": 0.05, "moved_per_stroke": 1.2,
+              "broken_per_stroke": 1.1, "entries": 50.0, "bearing_failures": 0.0},
+    "rules": [
+        {"policy": "rule-threshold", "mean_reward": 870.5, "std_reward": 6.0,
+         "min_reward": 861.0, "replaced_per_stroke": 0.4, "moved_per_stroke": 0.0,
+         "broken_per_stroke": 1.2, "entries": 40.0, "bearing_failures": 0.0},
+    ],
+    "best_rule": "rule-threshold",
+    "paired_difference": {"versus": "rule-threshold", "mean": 30.75, "ci95_low": 20.5,
+                          "ci95_high": 41.0, "n": 3, "per_seed": [30.0, 31.0, 31.25]},
+    "command": ["python", "-m", "trainer", "evaluate"],
+}
+
+
+def build_models(root: Path) -> Path:
+    """``fixed`` (the plan above, DEFAULT, with an evaluation) and ``idle`` (never acts)."""
+    root.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(
+        _fixed_plan_model(FIXED_TARGETS),
+        root / "fixed",
+        **_manifest_fields("fixed"),
+        evaluation=EVALUATION,
+    )
+    save_checkpoint(_fixed_plan_model({}), root / "idle", **_manifest_fields("idle"))
+    (root / "DEFAULT").write_text("fixed\n", encoding="utf-8")
+    return root
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def serve(models_dir: Path, database_url: str, api_key: str | None = None) -> Iterator[str]:
+    """uvicorn serving app.main:app on a free loopback port; yields its base URL."""
+    port = free_port()
+    env = {
+        **os.environ,
+        "TBM_MODELS_DIR": str(models_dir),
+        "TBM_DATABASE_URL": database_url,
+        "TBM_LOG_LEVEL": "WARNING",
+    }
+    env.pop("TBM_ACTIVE_MODEL", None)
+    env.pop("TBM_API_KEY", None)
+    if api_key is not None:
+        env["TBM_API_KEY"] = api_key
+    process = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
+         "--port", str(port), "--log-level", "warning"],
+        cwd=REPO,
+        env=env,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            if process.poll() is not None:
+                raise RuntimeError(f"uvicorn exited with {process.returncode} before it was ready")
+            try:
+                with urllib.request.urlopen(f"{base}/readyz", timeout=2) as response:
+                    if response.status == 200:
+                        break
+            except (urllib.error.URLError, ConnectionError, TimeoutError):
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("uvicorn was not ready within 60 s")
+            time.sleep(0.2)
+        yield base
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
