@@ -43,7 +43,8 @@ def save(
     caption: str, source: str,
 ) -> Artifact:
     png, csv = f"{stem}.png", f"{stem}.csv"
-    fig.savefig(out / png, dpi=DPI)
+    # "tight" keeps rotated tick labels (parallel coordinates) inside the picture.
+    fig.savefig(out / png, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     table.to_csv(out / csv, index=False)
     return Artifact(section, png, csv, title, caption, source)

@@ -132,7 +132,11 @@ def action_map(
     if len(table) < 5:
         raise ReportError(f"--episodes: only {len(table)} strokes to embed; the action map "
                           "needs at least 5")
-    xy = _embed(_features(vectors, n, features), method, perplexity, seed)
+    matrix = _features(vectors, n, features)
+    # Identical decisions have no neighbourhoods to keep, and t-SNE's PCA start divides by
+    # their zero variance (NaN, then a crash in its C code): one point at the origin says it.
+    identical = len(np.unique(matrix, axis=0)) < 2
+    xy = np.zeros((len(matrix), 2)) if identical else _embed(matrix, method, perplexity, seed)
     table.insert(2, "x", xy[:, 0])
     table.insert(3, "y", xy[:, 1])
     table = table[ACTION_MAP_COLUMNS]
@@ -158,6 +162,10 @@ def action_map(
         ax.set_xlabel(f"{name} dimension 1 [-]")
         ax.set_ylabel(f"{name} dimension 2 [-]")
         ax.set_title(f"coloured by {label.split(' [')[0]}", fontsize=9)
+    if identical:
+        for ax in axes.flat:
+            ax.text(0.5, 0.9, "all decisions identical: nothing to embed",
+                    transform=ax.transAxes, ha="center")
     episodes = len(data.records)
     title = (f"Action map of {checkpoint.model_id} ({checkpoint.algorithm}): {len(table)} "
              f"decisions of {episodes} episode(s), {name} of the "
