@@ -14,7 +14,14 @@ from typing import Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 __all__ = [
     "ALGORITHMS",
@@ -96,14 +103,19 @@ class Preset(BaseModel):
     vf_coef: float | None = Field(None, ge=0, description="Value loss weight.")
     max_grad_norm: float | None = Field(None, gt=0, description="Gradient clipping norm.")
 
+    @field_validator("net_arch", "critic_arch")
+    @classmethod
+    def _positive_sizes(cls, sizes: list[int] | None) -> list[int] | None:
+        if sizes is not None and any(size < 1 for size in sizes):
+            raise ValueError("layer sizes must be at least 1")
+        return sizes
+
     @model_validator(mode="after")
     def _check_algorithm_fields(self) -> Preset:
         allowed = _ALGO_KEYS[self.algorithm]
         for key in sorted(_OPTIONAL_KEYS - allowed):
             if getattr(self, key) is not None:
                 raise ValueError(f"{key} does not apply to {self.algorithm}")
-        if any(size < 1 for size in [*self.net_arch, *(self.critic_arch or [])]):
-            raise ValueError("layer sizes must be at least 1")
         if self.ent_coef == "auto" and self.algorithm != "SAC":
             raise ValueError("ent_coef 'auto' is for SAC only")
         if self.action_noise != "none" and self.algorithm not in OFF_POLICY:
