@@ -92,6 +92,11 @@ def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
     assert np.all(accepted.next_observation <= outcome.state.astype(np.float32) + 1e-7)
     again, _ = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
     np.testing.assert_array_equal(again[0].next_observation, accepted.next_observation)
+    own, _ = retrain_module.load_feedback_transitions(checkpoint, url, only_model=True)
+    assert len(own) == 2  # the rows were recommended by "parent"
+    checkpoint.manifest.model_id = "someone-else"
+    others, _ = retrain_module.load_feedback_transitions(checkpoint, url, only_model=True)
+    assert others == []
 
 
 def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
