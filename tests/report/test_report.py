@@ -47,8 +47,8 @@ def _check_png(path) -> None:
     assert path.read_bytes()[:8] == PNG_MAGIC, path
     image = matplotlib.image.imread(path)
     assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100, path
-    # A blank canvas would be one colour: a drawn figure has many.
-    assert len(np.unique(image.reshape(-1, image.shape[2]), axis=0)) > 10, path
+    # A blank canvas would be one colour: a drawn figure varies.
+    assert float(image[..., :3].std()) > 0.02, path
 
 
 def test_every_figure_is_a_png_with_its_csv(report):
