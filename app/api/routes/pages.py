@@ -95,7 +95,7 @@ def _heatmap(series: history.LifeSeries) -> dict[str, Any]:
     """Cells of the life-per-position chart: one column per stroke, one row per cutter."""
     points = series.points
     n = series.n_cutters
-    width, left, top, row_h = 900.0, 56.0, 12.0, 12.0
+    width, left, top, row_h = 900.0, 56.0, 12.0, 8.0
     col_w = (width - left - 8) / max(len(points), 1)
     cells = []
     for k, point in enumerate(points):
