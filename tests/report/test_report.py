@@ -214,3 +214,28 @@ def test_umap_without_the_package_is_a_clear_error(sources, tmp_path, capsys):
                  "--embedding", "umap"])
     assert code == 2
     assert "umap-learn" in capsys.readouterr().err
+
+
+def test_a_run_still_training_is_read_from_its_tensorboard_logs(sources, tmp_path):
+    import shutil
+
+    run = tmp_path / "runs" / "ppo-live"
+    shutil.copytree(sources.ppo, run)
+    (run / "validation.csv").unlink()
+    out = tmp_path / "out"
+    assert main(["report", str(run), "--out", str(out), "--no-model"]) == 0
+    table = pd.read_csv(out / "fig09-training-status-ppo-tiny.csv")
+    rewards = table[table["series"] == "validation/mean_reward"]
+    kept = pd.read_csv(sources.ppo / "validation.csv")
+    np.testing.assert_allclose(rewards["value"], kept["mean_reward"], rtol=1e-6)
+    assert list(rewards["timesteps"]) == list(kept["timesteps"])
+    assert set(rewards["source"]) == {"tensorboard"}
+    assert "no validation.csv yet" in (out / "index.html").read_text()
+
+
+def test_a_storage_url_alone_reports_all_its_studies(sources, tmp_path):
+    assert main(["report", sources.storage, "--out", str(tmp_path)]) == 0
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["study-tiny-td3-history.png", "study-tiny-td3-learning-paths.png",
+                    "study-tiny-td3-parallel.png"]
+    assert "no model figures" in (tmp_path / "index.html").read_text()

@@ -57,7 +57,11 @@ def build_report(request: ReportRequest) -> tuple[Path, list[Artifact]]:
     from trainer.report.studies import study_figures
 
     artifacts: list[Artifact] = []
-    notes: list[str] = []
+    notes = [
+        f"{path.label}: no validation.csv yet (still training, or interrupted); its validation "
+        "rows come from its TensorBoard logs"
+        for run in runs for path in run.agents if path.from_tensorboard
+    ]
     artifacts += learning_paths(runs, request.out)
     artifacts += best_paths(runs, request.out)
     artifacts += [training_status(run, request.out) for run in runs]

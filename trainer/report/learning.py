@@ -130,10 +130,11 @@ def best_paths(runs: list[Run], out: Path) -> list[Artifact]:
 
 def _status_table(run: Run) -> pd.DataFrame:
     history = run.kept.history
+    origin = "tensorboard" if run.kept.from_tensorboard else "validation.csv"
     rows = []
     for column in ("mean_reward", "std_reward", *CUTTER_SERIES):
         if column in history.columns:
-            rows.append(pd.DataFrame({"series": f"validation/{column}", "source": "validation.csv",
+            rows.append(pd.DataFrame({"series": f"validation/{column}", "source": origin,
                                       "timesteps": history["timesteps"],
                                       "value": history[column]}))
     scalars = read_tensorboard(run.kept.tensorboard)
@@ -202,5 +203,7 @@ def training_status(run: Run, out: Path) -> Artifact:
         caption="Top: validation reward (and the mean training-episode reward from TensorBoard); "
         "middle: broken, replaced and moved cutters per stroke in validation; bottom: the "
         "training losses logged to TensorBoard; all against training episodes.",
-        source=f"{run.folder}/validation.csv, {run.kept.tensorboard or 'no TensorBoard logs'}",
+        source=f"{run.folder}/"
+        f"{'tensorboard' if run.kept.from_tensorboard else 'validation.csv'}, "
+        f"{run.kept.tensorboard or 'no TensorBoard logs'}",
     )

@@ -39,6 +39,8 @@ class LearningPath:
     folder: Path
     history: pd.DataFrame
     tensorboard: Path | None
+    from_tensorboard: bool = False
+    """True for a run still training: its validation rows read from TensorBoard."""
 
     @property
     def best_reward(self) -> float:
@@ -91,8 +93,26 @@ def _tensorboard_dir(folder: Path) -> Path | None:
     return events[-1].parent if events else None
 
 
+def _history_from_tensorboard(folder: Path, events: Path | None) -> pd.DataFrame:
+    """The validation rows a run still training has logged (validation.csv comes at the end)."""
+    scalars = read_tensorboard(events)
+    validation = scalars[scalars["tag"].str.startswith("validation/")]
+    if validation.empty:
+        raise ReportError(f"RUN {folder}: no validation.csv and no validation/* scalars in its "
+                          "TensorBoard logs")
+    columns = validation["tag"].str.removeprefix("validation/")
+    history = validation.assign(column=columns).pivot_table(
+        index="timesteps", columns="column", values="value", aggfunc="last").reset_index()
+    history.columns.name = None
+    return history
+
+
 def _path(label: str, folder: Path) -> LearningPath:
-    return LearningPath(label, folder, _read_history(folder), _tensorboard_dir(folder))
+    events = _tensorboard_dir(folder)
+    if not (folder / "validation.csv").is_file() and events is not None:
+        return LearningPath(label, folder, _history_from_tensorboard(folder, events), events,
+                            from_tensorboard=True)
+    return LearningPath(label, folder, _read_history(folder), events)
 
 
 def load_run(folder: Path) -> Run:
@@ -109,7 +129,7 @@ def load_run(folder: Path) -> Run:
     agents = [
         _path(f"{name}/{seed_dir.name}", seed_dir)
         for seed_dir in sorted((folder / "seeds").glob("seed-*"), key=_seed_number)
-        if (seed_dir / "validation.csv").is_file()
+        if (seed_dir / "validation.csv").is_file() or _tensorboard_dir(seed_dir) is not None
     ]
     kept = _path(name, folder)
     validation = manifest.get("validation") or {}
