@@ -23,6 +23,7 @@ from app.api import errors
 from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core.config import Settings, get_settings
 from app.db.session import Database
+from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
 from app.services.registry import ModelRegistry
 
@@ -64,6 +65,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.database = database
     app.state.registry = registry
     app.state.advisor = Advisor()
+    app.state.writer = RecommendationWriter(database)
     log.info(
         "serving with database %s, models from %s, baseline %s",
         database.engine.url.render_as_string(hide_password=True),
@@ -73,6 +75,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
+        app.state.writer.close()
         database.dispose()
 
 

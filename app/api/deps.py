@@ -10,6 +10,7 @@ from fastapi.security import APIKeyHeader
 
 from app.core.config import Settings, get_settings
 from app.db.session import Database
+from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
 from app.services.registry import ModelRegistry
 
@@ -28,7 +29,12 @@ def get_advisor(request: Request) -> Advisor:
     return request.app.state.advisor
 
 
+def get_writer(request: Request) -> RecommendationWriter:
+    return request.app.state.writer
+
+
 DatabaseDep = Annotated[Database, Depends(get_database)]
+WriterDep = Annotated[RecommendationWriter, Depends(get_writer)]
 RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
 AdvisorDep = Annotated[Advisor, Depends(get_advisor)]
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Select, func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, aliased
 
 from app.db.models import Feedback, Recommendation
 from tbmsim.actions import Move, Plan, apply_plan
@@ -25,24 +25,33 @@ def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.nda
     What was done is the operator's ``performed`` plan when the latest feedback says
     'modified', nothing when it says 'rejected', else the recommended plan.
     """
-    last = session.scalars(
-        select(Recommendation)
+    others = aliased(Feedback)
+    latest_feedback = (
+        select(func.max(others.id))
+        .where(others.recommendation_id == Recommendation.id)
+        .correlate(Recommendation)
+        .scalar_subquery()
+    )
+    # One round trip, only the columns needed: this runs on every recommendation.
+    last = session.execute(
+        select(
+            Recommendation.cutter_life,
+            Recommendation.replace,
+            Recommendation.move,
+            Feedback.decision,
+            Feedback.performed,
+        )
+        .outerjoin(Feedback, Feedback.id == latest_feedback)
         .where(Recommendation.tbm_id == tbm_id)
         .order_by(Recommendation.created_at.desc())
         .limit(1)
     ).first()
     if last is None or len(last.cutter_life) != n_cutters:
         return None
-    feedback = session.scalars(
-        select(Feedback)
-        .where(Feedback.recommendation_id == last.id)
-        .order_by(Feedback.id.desc())
-        .limit(1)
-    ).first()
-    if feedback is not None and feedback.decision == "rejected":
+    if last.decision == "rejected":
         plan = Plan()
-    elif feedback is not None and feedback.decision == "modified" and feedback.performed:
-        plan = plan_of(feedback.performed["replace"], feedback.performed["move"])
+    elif last.decision == "modified" and last.performed:
+        plan = plan_of(last.performed["replace"], last.performed["move"])
     else:
         plan = plan_of(last.replace, last.move)
     return apply_plan(np.asarray(last.cutter_life, dtype=np.float64), plan).state

@@ -11,7 +11,17 @@ import uuid
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import JSON, CheckConstraint, DateTime, Float, ForeignKey, Integer, String, Text
+from sqlalchemy import (
+    JSON,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+)
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 from sqlalchemy.types import TypeDecorator
@@ -62,6 +72,8 @@ class Recommendation(Base):
     """One answer of ``POST /recommend``, stored with the validated request it answered."""
 
     __tablename__ = "recommendations"
+    # The machine's latest recommendation is read on every request.
+    __table_args__ = (Index("ix_recommendations_tbm_id_created_at", "tbm_id", "created_at"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_recommendation_id)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utc_now, index=True)

@@ -50,7 +50,7 @@ def test_migration_creates_exactly_the_models_tables(storage_url):
                 MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata
             )
             assert diff == []
-            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0001"
+            assert conn.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0002"
     finally:
         database.dispose()
 
@@ -185,3 +185,63 @@ def test_concurrent_feedback_writes_lose_nothing(make_client, storage_url):
     seen = {(item["operator"], item["comment"]) for item in page["items"]}
     assert seen == {(f"w{w}", str(i)) for w in range(threads) for i in range(per_thread)}
     assert len({item["id"] for item in page["items"]}) == threads * per_thread
+
+
+def _row(rec_id: str, **fields) -> dict:
+    from app.db.models import utc_now
+
+    values = {
+        "id": rec_id,
+        "created_at": utc_now(),
+        "tbm_id": None,
+        "stroke": None,
+        "model_id": "m",
+        "algorithm": "TD3",
+        "cutter_life": [1.0],
+        "blocky_broken": [],
+        "replace": [],
+        "move": [],
+        "estimated_reward": 1.0,
+        "do_nothing_reward": 1.0,
+        "q_value": None,
+        "baseline": {},
+        "warnings": [],
+        "request": {},
+    }
+    return {**values, **fields}
+
+
+def test_group_commit_stores_every_row_and_fails_only_the_bad_one(storage_url):
+    from app.db.writer import RecommendationWriter, WriterStoppedError
+
+    database = Database(storage_url)
+    database.migrate()
+    writer = RecommendationWriter(database)
+    try:
+        rows = [_row(f"r{i}") for i in range(60)]
+        rows[17]["model_id"] = None  # NOT NULL: this row cannot be stored
+        with ThreadPoolExecutor(max_workers=12) as pool:
+            futures = [pool.submit(writer.store, row) for row in rows]
+        failed = [i for i, f in enumerate(futures) if f.exception() is not None]
+        assert failed == [17]
+        writer.close()
+        with pytest.raises(WriterStoppedError):
+            writer.store(_row("late"))
+        with database.reading() as session:
+            stored = set(session.scalars(select(Recommendation.id)))
+        assert stored == {f"r{i}" for i in range(60)} - {"r17"}
+    finally:
+        writer.close()
+        database.dispose()
+
+
+def test_a_recommendation_that_cannot_be_stored_is_503(client, monkeypatch):
+    def broken(rows):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(client.app.state.writer, "_insert", broken)
+    response = client.post(
+        "/recommend", json={"cutter_life": [1.0] * SMALL_N, "model": "small-idle"}
+    )
+    assert response.status_code == 503
+    assert "could not be stored" in response.json()["detail"]

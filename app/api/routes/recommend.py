@@ -8,10 +8,10 @@ from collections.abc import Sequence
 import numpy as np
 from fastapi import APIRouter, HTTPException, status
 
-from app.api.deps import AdvisorDep, DatabaseDep, RegistryDep
+from app.api.deps import AdvisorDep, DatabaseDep, RegistryDep, WriterDep
 from app.api.errors import responses, validation_error
 from app.db import crud
-from app.db.models import Recommendation as RecommendationRow
+from app.db.models import new_recommendation_id, utc_now
 from app.schemas import (
     Baseline,
     EvaluateRequest,
@@ -88,56 +88,68 @@ def _scored_fields(scored: ScoredPlan) -> dict[str, object]:
     responses=responses(404, 503),
 )
 def recommend(
-    body: RecommendRequest, registry: RegistryDep, database: DatabaseDep, advisor: AdvisorDep
+    body: RecommendRequest,
+    registry: RegistryDep,
+    database: DatabaseDep,
+    advisor: AdvisorDep,
+    writer: WriterDep,
 ) -> Recommendation:
     checkpoint = resolve_model(registry, body.model)
     life = check_cutters(
         body.cutter_life, body.blocky_broken, checkpoint.n_cutters, f"model {checkpoint.model_id}"
     )
-    with database.writing() as session:
-        previous = None
-        # The model (wear_last_stroke) or the baseline rule (wear forecast) may read the last
-        # stroke's wear, which needs what this machine's cutters looked like after it.
-        if body.tbm_id is not None:
+    previous = None
+    # The model (wear_last_stroke) or the baseline rule (wear forecast) may read the last
+    # stroke's wear, which needs what this machine's cutters looked like after it.
+    if body.tbm_id is not None and (
+        advisor.rule_uses_history or "wear_last_stroke" in checkpoint.manifest.observation_features
+    ):
+        with database.reading() as session:
             previous = crud.previous_life_after(session, body.tbm_id, checkpoint.n_cutters)
-        advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
-        q_value = advice.q_value
-        warnings = list(advice.warnings)
-        if q_value is not None and not math.isfinite(q_value):
-            warnings.append("the critic's estimate is not a finite number; left out")
-            q_value = None
-        scored, base = advice.model_plan, advice.baseline
-        baseline_json = {
+    advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
+    q_value = advice.q_value
+    warnings = list(advice.warnings)
+    if q_value is not None and not math.isfinite(q_value):
+        warnings.append("the critic's estimate is not a finite number; left out")
+        q_value = None
+    scored, base = advice.model_plan, advice.baseline
+    row = {
+        "id": new_recommendation_id(),
+        "created_at": utc_now(),
+        "tbm_id": body.tbm_id,
+        "stroke": body.stroke,
+        "model_id": checkpoint.model_id,
+        "algorithm": checkpoint.algorithm,
+        "cutter_life": [float(v) for v in body.cutter_life],
+        "blocky_broken": list(body.blocky_broken),
+        "replace": list(scored.plan.replace),
+        "move": plan_moves(scored.plan),
+        "estimated_reward": scored.reward,
+        "do_nothing_reward": advice.do_nothing_reward,
+        "q_value": q_value,
+        "baseline": {
             "policy": advice.baseline_policy,
             "replace": list(base.plan.replace),
             "move": plan_moves(base.plan),
             "estimated_reward": base.reward,
             "warnings": base.warnings,
             "recommended_source": advice.recommended_source,
-        }
-        row = RecommendationRow(
-            tbm_id=body.tbm_id,
-            stroke=body.stroke,
-            model_id=checkpoint.model_id,
-            algorithm=checkpoint.algorithm,
-            cutter_life=[float(v) for v in body.cutter_life],
-            blocky_broken=list(body.blocky_broken),
-            replace=list(scored.plan.replace),
-            move=plan_moves(scored.plan),
-            estimated_reward=scored.reward,
-            do_nothing_reward=advice.do_nothing_reward,
-            q_value=q_value,
-            baseline=baseline_json,
-            warnings=warnings,
-            request=body.model_dump(mode="json"),
-        )
-        session.add(row)
-        session.flush()
+        },
+        "warnings": warnings,
+        "request": body.model_dump(mode="json"),
+    }
+    try:
+        writer.store(row)
+    except Exception as err:  # noqa: BLE001 - not stored means not answered
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            detail=f"the recommendation could not be stored ({type(err).__name__}); try again",
+        ) from None
     fields = _scored_fields(scored)
     fields["warnings"] = warnings
     return Recommendation(
-        recommendation_id=row.id,
-        created_at=row.created_at,
+        recommendation_id=row["id"],
+        created_at=row["created_at"],
         model=ModelRef(id=checkpoint.model_id, algorithm=checkpoint.algorithm),
         do_nothing_reward=advice.do_nothing_reward,
         q_value=q_value,

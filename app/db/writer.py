@@ -1,0 +1,91 @@
+"""Group commit of recommendations: one writer thread, one transaction (one fsync) per batch.
+
+With ``synchronous=FULL`` every SQLite commit waits for the disk (about 3.5 ms here), and
+SQLite has a single writer: committing each recommendation in its request thread caps the
+service at one fsync per request, and concurrent requests queue on the lock in SQLite's busy
+handler, which sleeps. Here a request hands its row to the writer and waits until the batch
+holding it is committed, so an answer still means "stored durably", but 16 concurrent requests
+share one fsync.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from concurrent.futures import Future
+from typing import Any
+
+from sqlalchemy import insert
+
+from app.db.models import Recommendation
+from app.db.session import Database
+
+log = logging.getLogger(__name__)
+
+MAX_BATCH = 256
+_STOP = object()
+
+
+class WriterStoppedError(RuntimeError):
+    pass
+
+
+class RecommendationWriter:
+    def __init__(self, database: Database, store_timeout_s: float = 30.0) -> None:
+        self.database = database
+        self.store_timeout_s = store_timeout_s
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="recommendation-writer", daemon=True)
+        self._accepting = True
+        self._thread.start()
+
+    def store(self, row: dict[str, Any]) -> None:
+        """Insert one recommendation; return once it is committed (raise if it was not)."""
+        if not self._accepting:
+            raise WriterStoppedError("the service is shutting down")
+        done: Future[None] = Future()
+        self._queue.put((row, done))
+        done.result(timeout=self.store_timeout_s)
+
+    def close(self) -> None:
+        """Commit what is queued, then stop the thread."""
+        self._accepting = False
+        self._queue.put(_STOP)
+        self._thread.join(timeout=60)
+
+    def _run(self) -> None:
+        stopping = False
+        while not stopping:
+            item = self._queue.get()
+            if item is _STOP:
+                break
+            batch = [item]
+            while len(batch) < MAX_BATCH:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is _STOP:
+                    stopping = True
+                    break
+                batch.append(item)
+            self._commit(batch)
+
+    def _commit(self, batch: list[tuple[dict[str, Any], Future[None]]]) -> None:
+        try:
+            self._insert([row for row, _ in batch])
+        except Exception:  # noqa: BLE001 - retried one by one so one bad row fails alone
+            if len(batch) > 1:
+                for item in batch:
+                    self._commit([item])
+                return
+            log.exception("cannot store recommendation %s", batch[0][0].get("id"))
+            batch[0][1].set_exception(RuntimeError("the recommendation could not be stored"))
+            return
+        for _, done in batch:
+            done.set_result(None)
+
+    def _insert(self, rows: list[dict[str, Any]]) -> None:
+        with self.database.writing() as session:
+            session.execute(insert(Recommendation), rows)

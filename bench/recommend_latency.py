@@ -1,0 +1,339 @@
+"""Latency and throughput of ``POST /recommend`` through a real uvicorn, next to the bare policy.
+
+    python bench/recommend_latency.py [--models-dir models] [--model ID] [--stand-in]
+        [--requests 2000] [--out bench/results/recommend_latency.json]
+
+Starts ``uvicorn app.main:app`` on loopback with one worker and a fresh SQLite database (WAL,
+synchronous=FULL: every recommendation is committed durably before the answer), then sends
+``--requests`` recommendations from 1 and from 16 concurrent keep-alive connections. The client
+is a lean asyncio HTTP/1.1 loop in this process (it shares the 2 cores with the server; its own
+cost is in the numbers). In the same run it times the bare forward pass of the policy
+(``Checkpoint.predict`` under ``torch.inference_mode``), the whole advisor without HTTP or the
+database, and Stable-Baselines3's ``predict``. It checks that every request was stored.
+
+``--stand-in`` serves an untrained checkpoint with the ``cpu-td3`` preset's network (latency
+does not depend on the weights) when no trained model is in ``--models-dir``; the JSON says so.
+Targets (issue 4): p50 under 2 ms and over 500 requests/s. Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from app.services.advisor import Advisor  # noqa: E402
+from tbmsim.checkpoint import Checkpoint, save_checkpoint, scan_models  # noqa: E402
+from tbmsim.config import SiteConfig  # noqa: E402
+
+TARGET_P50_MS = 2.0
+TARGET_RPS = 500.0
+
+
+def percentiles(samples_s: list[float]) -> dict[str, float]:
+    ms = np.asarray(samples_s) * 1000.0
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "max_ms": float(ms.max()),
+    }
+
+
+def make_stand_in(folder: Path) -> Checkpoint:
+    from stable_baselines3 import TD3
+
+    from tbmsim.env import CutterChangingEnv
+    from trainer.presets import load_preset
+
+    name, preset = load_preset("cpu-td3")
+    env = CutterChangingEnv()
+    model = TD3(
+        "MlpPolicy", env, seed=0, device="cpu", **preset.algorithm_kwargs(env.action_space.shape[0])
+    )
+    return save_checkpoint(
+        model,
+        folder / "stand-in-cpu-td3",
+        model_id="stand-in-cpu-td3",
+        net_arch=list(preset.net_arch),
+        critic_arch=list(preset.critic_arch or preset.net_arch),
+        activation=preset.activation,
+        site_config=SiteConfig().model_dump(),
+        preset=preset.model_dump(mode="json"),
+        preset_name=name,
+        seeds=[0],
+        timesteps=0,
+    )
+
+
+def pick_model(models_dir: Path, model_id: str | None) -> Checkpoint | None:
+    loaded, errors = scan_models(models_dir)
+    for folder, message in errors.items():
+        print(f"skipping {folder}: {message}", file=sys.stderr)
+    if model_id:
+        return loaded.get(model_id)
+    default = models_dir / "DEFAULT"
+    if default.is_file() and default.read_text().strip() in loaded:
+        return loaded[default.read_text().strip()]
+    if not loaded:
+        return None
+    return max(loaded.values(), key=lambda c: c.manifest.created_at)
+
+
+def states(n_cutters: int, count: int, seed: int) -> list[list[float]]:
+    rng = np.random.default_rng(seed)
+    life = rng.uniform(0.0, 1.0, (count, n_cutters))
+    life[life < 0.05] = 0.0
+    return [[round(float(v), 6) for v in row] for row in life]
+
+
+def time_calls(call, inputs: list, rounds: int) -> list[float]:
+    samples = []
+    for i in range(rounds):
+        item = inputs[i % len(inputs)]
+        start = time.perf_counter()
+        call(item)
+        samples.append(time.perf_counter() - start)
+    return samples
+
+
+def bare_forward(checkpoint: Checkpoint, lives: list[list[float]], rounds: int) -> dict:
+    observations = [checkpoint.observe(np.asarray(life)) for life in lives]
+    time_calls(checkpoint.predict, observations, 200)  # warm-up
+    out = percentiles(time_calls(checkpoint.predict, observations, rounds))
+    advisor = Advisor()
+    arrays = [np.asarray(life) for life in lives]
+    time_calls(lambda life: advisor.advise(checkpoint, life, [], None), arrays, 100)
+    advise = percentiles(
+        time_calls(lambda life: advisor.advise(checkpoint, life, [], None), arrays, rounds // 2)
+    )
+    result = {"checkpoint_predict": out, "advisor_without_http_or_db": advise}
+    try:
+        from tbmsim.checkpoint import rebuild_sb3_model
+        from tbmsim.env import CutterChangingEnv
+
+        sb3 = rebuild_sb3_model(checkpoint, CutterChangingEnv(checkpoint.site_config))
+        obs32 = [np.asarray(o, dtype=np.float32) for o in observations]
+
+        def sb3_predict(o):
+            return sb3.predict(o, deterministic=True)
+
+        time_calls(sb3_predict, obs32, 100)
+        result["sb3_predict"] = percentiles(time_calls(sb3_predict, obs32, rounds // 2))
+        same = all(
+            np.array_equal(sb3.predict(o, deterministic=True)[0], checkpoint.predict(o))
+            for o in obs32[:50]
+        )
+        result["plain_torch_equals_sb3_on_50_states"] = bool(same)
+    except Exception as err:  # noqa: BLE001 - the comparison is extra information
+        result["sb3_predict"] = f"not measured: {type(err).__name__}: {err}"
+    return result
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise SystemExit(f"uvicorn exited with {server.returncode} before it was ready")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
+                if reply.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("uvicorn did not become ready in time")
+
+
+def request_bytes(port: int, body: dict) -> bytes:
+    payload = json.dumps(body).encode()
+    head = (
+        f"POST /recommend HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+        f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
+    )
+    return head.encode() + payload
+
+
+async def read_response(reader: asyncio.StreamReader) -> int:
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split()[1])
+    length = next(
+        int(h.split(":", 1)[1]) for h in lines[1:] if h.lower().startswith("content-length")
+    )
+    await reader.readexactly(length)
+    return status
+
+
+async def run_clients(port: int, bodies: list[bytes], clients: int) -> dict:
+    queue = list(range(len(bodies)))
+    latencies: list[float] = []
+    statuses: dict[int, int] = {}
+
+    async def client() -> None:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            while queue:
+                i = queue.pop()
+                start = time.perf_counter()
+                writer.write(bodies[i])
+                status = await read_response(reader)
+                latencies.append(time.perf_counter() - start)
+                statuses[status] = statuses.get(status, 0) + 1
+        finally:
+            writer.close()
+
+    start = time.perf_counter()
+    await asyncio.gather(*(client() for _ in range(clients)))
+    wall = time.perf_counter() - start
+    return {
+        "clients": clients,
+        "requests": len(latencies),
+        "statuses": {str(k): v for k, v in sorted(statuses.items())},
+        "requests_per_s": len(latencies) / wall,
+        "wall_s": wall,
+        **percentiles(latencies),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models-dir", type=Path, default=ROOT / "models")
+    parser.add_argument("--model", help="model id (default: models/DEFAULT, else the newest)")
+    parser.add_argument("--stand-in", action="store_true",
+                        help="serve an untrained cpu-td3-sized checkpoint if none is found")
+    parser.add_argument("--requests", type=int, default=2000, help="requests per scenario")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/recommend_latency.json")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+
+    work = Path(tempfile.mkdtemp(prefix="recommend-bench-"))
+    checkpoint = pick_model(args.models_dir, args.model)
+    models_dir = args.models_dir
+    stand_in = False
+    if checkpoint is None:
+        if not args.stand_in:
+            print(f"error: no loadable model in {args.models_dir} (--stand-in)", file=sys.stderr)
+            return 2
+        models_dir = work / "models"
+        checkpoint = make_stand_in(models_dir)
+        stand_in = True
+    n = checkpoint.n_cutters
+    lives = states(n, 512, seed=2_000_000)
+    bare = bare_forward(checkpoint, lives, rounds=4000)
+
+    database = work / "bench.sqlite"
+    port = free_port()
+    env = {
+        **os.environ,
+        "TBM_MODELS_DIR": str(models_dir),
+        "TBM_DATABASE_URL": f"sqlite:///{database}",
+        "TBM_ACTIVE_MODEL": checkpoint.model_id,
+        "TBM_LOG_LEVEL": "WARNING",
+    }
+    env.pop("TBM_API_KEY", None)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
+         "--port", str(port), "--workers", "1", "--log-level", "warning", "--no-access-log"],
+        cwd=ROOT,
+        env=env,
+    )
+    try:
+        wait_ready(port, server)
+        scenarios = []
+        sent = 0
+        for clients in (1, 16):
+            bodies = [
+                request_bytes(
+                    port,
+                    {"cutter_life": lives[i % len(lives)], "tbm_id": f"TBM-{i % 16}", "stroke": i},
+                )
+                for i in range(args.requests)
+            ]
+            asyncio.run(run_clients(port, bodies[:200], clients))  # warm-up
+            scenarios.append(asyncio.run(run_clients(port, bodies, clients)))
+            sent += 200 + args.requests
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    with sqlite3.connect(database) as conn:
+        stored = conn.execute("SELECT COUNT(*) FROM recommendations").fetchone()[0]
+
+    result = {
+        "benchmark": "POST /recommend through uvicorn (1 worker, loopback), recommendation stored",
+        "command": "python bench/recommend_latency.py " + " ".join(sys.argv[1:]),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": {
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+        },
+        "model": {
+            "id": checkpoint.model_id,
+            "algorithm": checkpoint.algorithm,
+            "net_arch": checkpoint.manifest.net_arch,
+            "n_cutters": n,
+            "untrained_stand_in": stand_in,
+        },
+        "database": "SQLite WAL, synchronous=FULL (durable on commit)",
+        "bare_policy": bare,
+        "http": scenarios,
+        "stored": {"sent": sent, "rows": stored, "all_stored": stored == sent},
+        "targets": {
+            "p50_ms_below": TARGET_P50_MS,
+            "requests_per_s_above": TARGET_RPS,
+            "met": {
+                f"{s['clients']}_clients": {
+                    "p50": s["p50_ms"] < TARGET_P50_MS,
+                    "requests_per_s": s["requests_per_s"] > TARGET_RPS,
+                }
+                for s in scenarios
+            },
+        },
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    for s in scenarios:
+        print(
+            f"{s['clients']:>2} clients: p50 {s['p50_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, "
+            f"{s['requests_per_s']:.0f} req/s, statuses {s['statuses']}"
+        )
+    print(
+        f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us; advisor p50 "
+        f"{bare['advisor_without_http_or_db']['p50_ms'] * 1000:.0f} us; stored {stored}/{sent}"
+    )
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
