@@ -124,7 +124,8 @@ export function drawCutterhead(svg, { geometry, life, blocky, targets, selected,
         x: p.x, y: p.y, class: "cutter-life", "font-size": (marker * 0.78).toFixed(1),
         fill: value >= 0.12 && value < 0.88 ? "#111" : "#fff",
       }, g);
-      text.textContent = String(Math.round(value * 100));
+      // "<1" rather than "0": a nearly worn cutter must not read as a broken one.
+      text.textContent = value < 0.005 ? "<1" : String(Math.round(value * 100));
     } else {
       const k = marker * 0.5;
       el("path", {
