@@ -239,3 +239,16 @@ def test_a_storage_url_alone_reports_all_its_studies(sources, tmp_path):
     assert pngs == ["study-tiny-td3-history.png", "study-tiny-td3-learning-paths.png",
                     "study-tiny-td3-parallel.png"]
     assert "no model figures" in (tmp_path / "index.html").read_text()
+
+
+def test_two_runs_with_one_model_id_get_separate_figures(sources, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy-of-ppo"
+    shutil.copytree(sources.ppo, copy)
+    out = tmp_path / "out"
+    assert main(["report", str(sources.ppo), str(copy), "--out", str(out), "--no-model"]) == 0
+    assert (out / "fig09-training-status-ppo-tiny.png").is_file()
+    assert (out / "fig09-training-status-ppo-tiny-2.png").is_file()
+    paths = pd.read_csv(out / "fig07-learning-paths-PPO.csv")
+    assert sorted(paths["path"].unique()) == ["ppo-tiny", "ppo-tiny-2"]

@@ -213,11 +213,24 @@ def find_sources(
     elif studies and not any(_is_storage_url(r) or r.endswith(".db") for r in references):
         raise ReportError("--study needs --storage URL (or a storage URL argument)")
     seen: set[Path] = set()
+    names: set[str] = set()
     unique = []
     for run in runs:
-        if run.folder.resolve() not in seen:
-            seen.add(run.folder.resolve())
-            unique.append(run)
+        if run.folder.resolve() in seen:
+            continue
+        seen.add(run.folder.resolve())
+        # A copied run folder keeps its model id; its figures must not overwrite the original's.
+        name, k = run.name, 1
+        while name in names:
+            k += 1
+            name = f"{run.name}-{k}"
+        if name != run.name:
+            run.name = name
+            run.kept.label = name
+            for agent in run.agents:
+                agent.label = f"{name}/{agent.folder.name}" if agent is not run.kept else name
+        names.add(name)
+        unique.append(run)
     return unique, sources
 
 
