@@ -231,3 +231,16 @@ def test_feedback_from_the_page_is_stored_where_history_reads_it(page_client, tm
         rows = db.execute("SELECT decision FROM feedback WHERE recommendation_id = ?",
                           (rec["recommendation_id"],)).fetchall()
     assert rows == [("accepted",)]
+
+
+def test_pages_render_without_any_model(make_page_client, tmp_path):
+    empty = tmp_path / "no-models"
+    empty.mkdir()
+    client = make_page_client(models_dir=empty)
+    advisor = client.get("/")
+    assert advisor.status_code == 200
+    assert "No model is loaded: the service cannot recommend" in advisor.text
+    models = client.get("/ui/models")
+    assert models.status_code == 200
+    assert "No model is loaded." in models.text
+    assert client.get("/ui/history").status_code == 200
