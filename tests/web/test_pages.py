@@ -244,3 +244,25 @@ def test_pages_render_without_any_model(make_page_client, tmp_path):
     assert models.status_code == 200
     assert "No model is loaded." in models.text
     assert client.get("/ui/history").status_code == 200
+
+
+def test_history_page_charts_one_position_over_the_strokes(page_client):
+    for stroke, value in enumerate((0.9, 0.6, 0.0)):
+        _recommend(page_client, "TBM-1", stroke, c12=value)
+    html = page_client.get("/ui/history", params={"tbm_id": "TBM-1", "position": 12}).text
+    chart = re.search(r'<svg id="position-chart".*?</svg>', html, re.S).group(0)
+    assert 'data-position="12"' in chart
+    titles = re.findall(r"<title>([^<]+)</title>", chart)
+    assert titles == ["stroke 0: life 0.90", "stroke 1: life 0.60", "stroke 2: life 0.00"]
+    ys = [float(y) for y in re.findall(r'<circle cx="[^"]+" cy="([^"]+)"', chart)]
+    assert ys[0] < ys[1] < ys[2]  # lower life drawn lower
+    assert '<option value="12" selected>' in html
+    # Without a position: the outermost cutter; an out-of-range one falls back to it too.
+    default = page_client.get("/ui/history", params={"tbm_id": "TBM-1"}).text
+    assert f'data-position="{DEFAULT_N - 1}"' in default
+    beyond = page_client.get("/ui/history", params={"tbm_id": "TBM-1", "position": 500}).text
+    assert f'data-position="{DEFAULT_N - 1}"' in beyond
+    for bad in ("-1", "x", "1e3"):
+        page = page_client.get("/ui/history", params={"tbm_id": "TBM-1", "position": bad})
+        assert page.status_code == 200
+        assert f'data-position="{DEFAULT_N - 1}"' in page.text

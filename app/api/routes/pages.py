@@ -138,11 +138,40 @@ def _heatmap(series: history.LifeSeries) -> dict[str, Any]:
     }
 
 
+def _position_line(series: history.LifeSeries, position: int) -> dict[str, Any]:
+    """One cutter position's life over the strokes, as a polyline (0 at the bottom)."""
+    points = series.points
+    width, left, top, plot_h = 900.0, 56.0, 10.0, 160.0
+    step = (width - left - 8) / max(len(points) - 1, 1)
+    coords = []
+    dots = []
+    for k, point in enumerate(points):
+        value = point.cutter_life[position]
+        x = round(left + k * step, 2)
+        y = round(top + (1 - value) * plot_h, 2)
+        coords.append(f"{x},{y}")
+        label = f"stroke {point.stroke}" if point.stroke is not None else f"state {k + 1}"
+        dots.append({"x": x, "y": y, "fill": life_colour(value),
+                     "title": f"{label}: life {value:.2f}"})
+    return {
+        "width": width,
+        "height": top + plot_h + 24,
+        "left": left,
+        "right": width - 8,
+        "polyline": " ".join(coords),
+        "dots": dots,
+        "y_ticks": [{"label": f"{v:.1f}", "y": top + (1 - v) * plot_h} for v in (0, 0.5, 1)],
+        "position": position,
+    }
+
+
 @router.get("/ui/history", response_class=HTMLResponse)
 def history_page(
     request: Request,
     database: DatabaseDep,
-    tbm_id: Annotated[str | None, Query(max_length=128)] = None,
+    tbm_id: str | None = None,
+    # Text, not int: a mistyped link must still give the page, not a JSON error body.
+    position: Annotated[str | None, Query(max_length=8)] = None,
 ) -> HTMLResponse:
     with database.reading() as session:
         machines = history.tbm_summaries(session)
@@ -160,6 +189,14 @@ def history_page(
         series = (
             history.life_series(session, selected, CHART_POINTS) if selected is not None else None
         )
+    chart = line = None
+    if series is not None and series.points:
+        chart = _heatmap(series)
+        # Default: the outermost cutter, the one that wears fastest.
+        shown = int(position) if position and position.isdecimal() else None
+        if shown is not None and shown >= series.n_cutters:
+            shown = None
+        line = _position_line(series, series.n_cutters - 1 if shown is None else shown)
     return TEMPLATES.TemplateResponse(
         request,
         "history.html",
@@ -168,7 +205,9 @@ def history_page(
             "machines": machines,
             "selected": selected,
             "groups": groups,
-            "chart": _heatmap(series) if series is not None and series.points else None,
+            "chart": chart,
+            "line": line,
+            "n_cutters": series.n_cutters if series is not None else 0,
             "legend": [{"life": v / 4, "fill": life_colour(v / 4)} for v in range(5)],
             "broken_colour": BROKEN_COLOUR,
         },
