@@ -169,6 +169,10 @@ def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> N
     raise SystemExit("uvicorn did not become ready in time")
 
 
+def healthz_bytes(port: int) -> bytes:
+    return f"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode()
+
+
 def request_bytes(port: int, body: dict) -> bytes:
     payload = json.dumps(body).encode()
     head = (
@@ -231,6 +235,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(1)
 
+    load_before = os.getloadavg()[0]
     work = Path(tempfile.mkdtemp(prefix="recommend-bench-"))
     checkpoint = pick_model(args.models_dir, args.model)
     models_dir = args.models_dir
@@ -264,6 +269,10 @@ def main() -> int:
     )
     try:
         wait_ready(port, server)
+        # The floor: an endpoint that does nothing, through the same server and client.
+        probe = [healthz_bytes(port)] * min(args.requests, 1000)
+        asyncio.run(run_clients(port, probe[:100], 1))
+        floor = asyncio.run(run_clients(port, probe, 1))
         scenarios = []
         sent = 0
         for clients in (1, 16):
@@ -296,6 +305,9 @@ def main() -> int:
             "cpu_count": os.cpu_count(),
             "torch": torch.__version__,
             "torch_threads": torch.get_num_threads(),
+            # The cores are shared with other people's jobs; this says how busy they were.
+            "load_average_1min_before": load_before,
+            "load_average_1min_after": os.getloadavg()[0],
         },
         "model": {
             "id": checkpoint.model_id,
@@ -307,6 +319,7 @@ def main() -> int:
         "database": "SQLite WAL, synchronous=FULL (durable on commit)",
         "bare_policy": bare,
         "http": scenarios,
+        "http_floor_get_healthz_1_client": floor,
         "stored": {"sent": sent, "rows": stored, "all_stored": stored == sent},
         "targets": {
             "p50_ms_below": TARGET_P50_MS,
@@ -327,6 +340,7 @@ def main() -> int:
             f"{s['clients']:>2} clients: p50 {s['p50_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, "
             f"{s['requests_per_s']:.0f} req/s, statuses {s['statuses']}"
         )
+    print(f"GET /healthz floor: p50 {floor['p50_ms']:.2f} ms, {floor['requests_per_s']:.0f} req/s")
     print(
         f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us; advisor p50 "
         f"{bare['advisor_without_http_or_db']['p50_ms'] * 1000:.0f} us; stored {stored}/{sent}"

@@ -8,7 +8,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Select, func, select
+from sqlalchemy import Select, bindparam, func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.db.models import Feedback, Recommendation
@@ -19,12 +19,7 @@ def plan_of(replace: list[int], moves: list[dict[str, int]]) -> Plan:
     return Plan(tuple(replace), tuple(Move(int(m["from"]), int(m["to"])) for m in moves))
 
 
-def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.ndarray | None:
-    """Life of each cutter after what was done at the machine's last recommendation.
-
-    What was done is the operator's ``performed`` plan when the latest feedback says
-    'modified', nothing when it says 'rejected', else the recommended plan.
-    """
+def _latest_for_machine() -> Select[Any]:
     others = aliased(Feedback)
     latest_feedback = (
         select(func.max(others.id))
@@ -32,8 +27,7 @@ def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.nda
         .correlate(Recommendation)
         .scalar_subquery()
     )
-    # One round trip, only the columns needed: this runs on every recommendation.
-    last = session.execute(
+    return (
         select(
             Recommendation.cutter_life,
             Recommendation.replace,
@@ -42,10 +36,24 @@ def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.nda
             Feedback.performed,
         )
         .outerjoin(Feedback, Feedback.id == latest_feedback)
-        .where(Recommendation.tbm_id == tbm_id)
+        .where(Recommendation.tbm_id == bindparam("tbm_id"))
         .order_by(Recommendation.created_at.desc())
         .limit(1)
-    ).first()
+    )
+
+
+# Built once: constructing the statement costs more than running it, and it runs on every
+# recommendation. One round trip, only the columns needed.
+_LATEST_FOR_MACHINE = _latest_for_machine()
+
+
+def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+    """Life of each cutter after what was done at the machine's last recommendation.
+
+    What was done is the operator's ``performed`` plan when the latest feedback says
+    'modified', nothing when it says 'rejected', else the recommended plan.
+    """
+    last = session.execute(_LATEST_FOR_MACHINE, {"tbm_id": tbm_id}).first()
     if last is None or len(last.cutter_life) != n_cutters:
         return None
     if last.decision == "rejected":
