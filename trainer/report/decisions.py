@@ -238,18 +238,21 @@ def episode_decisions(
                         interpolation="nearest")
     fig.colorbar(image, ax=[ax_r, ax_h], label="cutter life before the stroke's action [-]",
                  fraction=0.03)
+    # Markers shrink with the range so that the life colours stay readable under them.
+    size = float(np.clip(1500 / (hi - lo), 4, 30))
     replaced = [(s, i) for s in range(lo, hi) for i in record.replaced[s]]
     if replaced:
         xs, ys = zip(*replaced, strict=True)
-        ax_h.scatter(xs, ys, marker="x", color="tab:blue", s=30, label="replaced")
-    moves = [(s, i, j) for s in range(lo, hi) for i, j in record.moves[s]]
-    for k, (s, i, j) in enumerate(moves):
-        ax_h.annotate("", xy=(s, j), xytext=(s, i),
-                      arrowprops={"arrowstyle": "->", "color": "tab:purple", "lw": 1.2})
-        ax_h.scatter([s], [i], marker="o", facecolors="none", edgecolors="tab:purple", s=30,
-                     label="moved (arrow to its new position)" if k == 0 else None)
-    if replaced or moves:
-        ax_h.legend(fontsize=8, loc="upper right")
+        ax_h.scatter(xs, ys, marker="x", color="tab:blue", s=size, lw=1, label="replaced")
+    moves = np.array([(s, i, j) for s in range(lo, hi) for i, j in record.moves[s]])
+    if len(moves):
+        ax_h.vlines(moves[:, 0], moves[:, 1], moves[:, 2], color="tab:purple", lw=1)
+        ax_h.scatter(moves[:, 0], moves[:, 1], marker="o", facecolors="none",
+                     edgecolors="tab:purple", s=size, lw=1,
+                     label="moved (circle: old position, line to the new one)")
+        ax_h.scatter(moves[:, 0], moves[:, 2], marker="_", color="tab:purple", s=size)
+    if replaced or len(moves):
+        ax_h.legend(fontsize=8, loc="upper right", framealpha=0.9)
     ax_h.set_xlabel("stroke [-] (one stroke = "
                     f"{checkpoint.site_config.stroke_length:g} m of advance)")
     ax_h.set_ylabel("cutter position [-]\n(0 = centre)")
@@ -263,7 +266,8 @@ def episode_decisions(
         fig, table, out, stem,
         section="Fig. 10: decisions in one episode", title=title,
         caption=f"Life of each cutter (rows) over strokes {lo}-{hi - 1}, with the cutters "
-        "replaced (x) and moved (arrow from old to new position); the reward per stroke above.",
+        "replaced (x) and moved (circle at the old position, line to the new one); the reward per "
+        "stroke above.",
         source=source,
     )]
     life_title = (f"{checkpoint.model_id} ({checkpoint.algorithm}), episode seed {record.seed}, "
