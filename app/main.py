@@ -21,7 +21,9 @@ from prometheus_fastapi_instrumentator import Instrumentator
 
 from app.api import errors
 from app.api.routes import feedback, health, history, models, pages, recommend
+from app.core import limits
 from app.core.config import Settings, get_settings
+from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
@@ -83,6 +85,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """A new app; ``settings`` default to a fresh read of the environment (TBM_*)."""
     settings = settings if settings is not None else Settings()
     _configure_logging(settings.log_level)
+    configure_access_log(settings.log_level)
     app = FastAPI(
         title="TBM cutter advisor",
         version="0.1.0",
@@ -108,6 +111,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     Instrumentator(registry=CollectorRegistry(), excluded_handlers=["/metrics"]).instrument(
         app
     ).expose(app, endpoint="/metrics", include_in_schema=False)
+    # Added last, so outermost: even a refused oversized body gets its log line and request id.
+    limits.install(app, settings.max_body_bytes)
+    app.add_middleware(RequestLog)
     return app
 
 

@@ -148,6 +148,23 @@ def bare_forward(checkpoint: Checkpoint, lives: list[list[float]], rounds: int) 
     return result
 
 
+def fsync_cost_ms(folder: Path, rounds: int = 50) -> float:
+    """Median time of a small write + fsync in the database's folder: the floor of a commit."""
+    path = folder / f".fsync-probe-{os.getpid()}"
+    samples = []
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        for _ in range(rounds):
+            start = time.perf_counter()
+            os.write(fd, b"x" * 512)
+            os.fsync(fd)
+            samples.append(time.perf_counter() - start)
+    finally:
+        os.close(fd)
+        path.unlink(missing_ok=True)
+    return float(np.median(samples) * 1000)
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -231,6 +248,12 @@ def main() -> int:
     parser.add_argument("--stand-in", action="store_true",
                         help="serve an untrained cpu-td3-sized checkpoint if none is found")
     parser.add_argument("--requests", type=int, default=2000, help="requests per scenario")
+    parser.add_argument(
+        "--database-dir",
+        type=Path,
+        help="folder of the SQLite file (default: a temporary folder on the disk); e.g. /dev/shm "
+        "to see what the disk's fsync costs",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/recommend_latency.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -251,7 +274,7 @@ def main() -> int:
     lives = states(n, 512, seed=2_000_000)
     bare = bare_forward(checkpoint, lives, rounds=4000)
 
-    database = work / "bench.sqlite"
+    database = (args.database_dir or work) / f"bench-{os.getpid()}.sqlite"
     port = free_port()
     env = {
         **os.environ,
@@ -294,6 +317,9 @@ def main() -> int:
             server.kill()
     with sqlite3.connect(database) as conn:
         stored = conn.execute("SELECT COUNT(*) FROM recommendations").fetchone()[0]
+    fsync_ms = fsync_cost_ms(database.parent)
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{database}{suffix}").unlink(missing_ok=True)
 
     result = {
         "benchmark": "POST /recommend through uvicorn (1 worker, loopback), recommendation stored",
@@ -316,7 +342,11 @@ def main() -> int:
             "n_cutters": n,
             "untrained_stand_in": stand_in,
         },
-        "database": "SQLite WAL, synchronous=FULL (durable on commit)",
+        "database": {
+            "engine": "SQLite WAL, synchronous=FULL (durable on commit)",
+            "file": str(database),
+            "fsync_ms_p50": fsync_ms,
+        },
         "bare_policy": bare,
         "http": scenarios,
         "http_floor_get_healthz_1_client": floor,
@@ -340,6 +370,7 @@ def main() -> int:
             f"{s['clients']:>2} clients: p50 {s['p50_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, "
             f"{s['requests_per_s']:.0f} req/s, statuses {s['statuses']}"
         )
+    print(f"fsync in {database.parent}: p50 {fsync_ms:.2f} ms")
     print(f"GET /healthz floor: p50 {floor['p50_ms']:.2f} ms, {floor['requests_per_s']:.0f} req/s")
     print(
         f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us; advisor p50 "

@@ -16,20 +16,23 @@ from app.services.registry import ModelRegistry
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 
+# The getters are async: FastAPI runs a plain ``def`` dependency in a worker thread, and a
+# thread handoff costs more than the whole recommendation on busy cores.
 
-def get_database(request: Request) -> Database:
+
+async def get_database(request: Request) -> Database:
     return request.app.state.database
 
 
-def get_registry(request: Request) -> ModelRegistry:
+async def get_registry(request: Request) -> ModelRegistry:
     return request.app.state.registry
 
 
-def get_advisor(request: Request) -> Advisor:
+async def get_advisor(request: Request) -> Advisor:
     return request.app.state.advisor
 
 
-def get_writer(request: Request) -> RecommendationWriter:
+async def get_writer(request: Request) -> RecommendationWriter:
     return request.app.state.writer
 
 

@@ -33,6 +33,9 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS."
     )
+    max_body_bytes: int = Field(
+        1 << 20, ge=1024, le=1 << 30, description="Larger request bodies are refused with 413."
+    )
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for inference.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 

@@ -10,6 +10,7 @@ share one fsync.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
@@ -47,6 +48,15 @@ class RecommendationWriter:
         done: Future[None] = Future()
         self._queue.put((row, done))
         done.result(timeout=self.store_timeout_s)
+
+    async def store_async(self, row: dict[str, Any]) -> None:
+        """The same from the event loop, without a worker thread: each handoff between threads
+        costs a scheduler wake-up, several milliseconds on busy shared cores."""
+        if not self._accepting:
+            raise WriterStoppedError("the service is shutting down")
+        done: Future[None] = Future()
+        self._queue.put((row, done))
+        await asyncio.wait_for(asyncio.wrap_future(done), timeout=self.store_timeout_s)
 
     def close(self) -> None:
         """Commit what is queued, then stop the thread."""

@@ -14,6 +14,7 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from app.core.logging import note_model
 from tbmsim.checkpoint import Checkpoint, scan_models
 
 log = logging.getLogger(__name__)
@@ -108,8 +109,12 @@ class ModelRegistry:
         if model_id is None:
             if current.active is None:
                 raise NoActiveModelError("no active model is loaded")
-            return current.active
-        try:
-            return current.models[model_id]
-        except KeyError:
-            raise UnknownModelError(model_id) from None
+            checkpoint = current.active
+        else:
+            try:
+                checkpoint = current.models[model_id]
+            except KeyError:
+                raise UnknownModelError(model_id) from None
+        # The request's log line names the model that answered it.
+        note_model(checkpoint.model_id)
+        return checkpoint

@@ -14,6 +14,7 @@ from fastapi.responses import StreamingResponse
 
 from app.api.deps import DatabaseDep, WriteAccess
 from app.api.errors import responses, validation_error
+from app.core.logging import note_model
 from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
@@ -55,6 +56,7 @@ def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead
                 status.HTTP_404_NOT_FOUND,
                 detail=f"recommendation {body.recommendation_id!r} does not exist",
             )
+        note_model(rec.model_id)
         performed = None
         if body.performed is not None:
             plan = Plan(

@@ -7,11 +7,13 @@ from collections.abc import Sequence
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, status
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import AdvisorDep, DatabaseDep, RegistryDep, WriterDep
 from app.api.errors import responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
+from app.db.session import Database
 from app.schemas import (
     Baseline,
     EvaluateRequest,
@@ -81,13 +83,27 @@ def _scored_fields(scored: ScoredPlan) -> dict[str, object]:
     }
 
 
+def _read_previous(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+    with database.reading() as session:
+        return crud.previous_life_after(session, tbm_id, n_cutters)
+
+
+async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+    # The route runs on the event loop (see deps.py). A SQLite read is a local sub-millisecond
+    # query, done in place; a server database answers over the network, so a worker thread
+    # waits for it instead of the loop.
+    if database.backend == "sqlite":
+        return _read_previous(database, tbm_id, n_cutters)
+    return await run_in_threadpool(_read_previous, database, tbm_id, n_cutters)
+
+
 @router.post(
     "/recommend",
     response_model=Recommendation,
     summary="The active (or named) model's plan for a cutterhead state, stored",
     responses=responses(404, 503),
 )
-def recommend(
+async def recommend(
     body: RecommendRequest,
     registry: RegistryDep,
     database: DatabaseDep,
@@ -104,8 +120,7 @@ def recommend(
     if body.tbm_id is not None and (
         advisor.rule_uses_history or "wear_last_stroke" in checkpoint.manifest.observation_features
     ):
-        with database.reading() as session:
-            previous = crud.previous_life_after(session, body.tbm_id, checkpoint.n_cutters)
+        previous = await _previous_state(database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
     q_value = advice.q_value
     warnings = list(advice.warnings)
@@ -139,7 +154,7 @@ def recommend(
         "request": body.model_dump(mode="json"),
     }
     try:
-        writer.store(row)
+        await writer.store_async(row)
     except Exception as err:  # noqa: BLE001 - not stored means not answered
         raise HTTPException(
             status.HTTP_503_SERVICE_UNAVAILABLE,
@@ -167,7 +182,7 @@ def recommend(
     summary="Score the operator's own plan on a state (what-if; nothing is stored)",
     responses=responses(404),
 )
-def evaluate(body: EvaluateRequest, registry: RegistryDep) -> Evaluation:
+async def evaluate(body: EvaluateRequest, registry: RegistryDep) -> Evaluation:
     config: SiteConfig
     model: ModelRef | None = None
     if body.model is not None or registry.current.active is not None:
