@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import pickle
 import shutil
 from pathlib import Path
@@ -136,8 +137,19 @@ def test_a_checkpoint_that_does_not_fit_its_site_is_refused(make_client, own_mod
     manifest = json.loads(manifest_path.read_text())
     manifest["site_config"]["cutterhead_diameter"] = 8.0  # 41 cutters, weights for 5
     manifest_path.write_text(json.dumps(manifest))
-    body = make_client(models_dir=own_models).get("/models").json()
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler(level=logging.ERROR)
+    handler.emit = records.append
+    logger = logging.getLogger("app")
+    logger.addHandler(handler)
+    try:
+        body = make_client(models_dir=own_models).get("/models").json()
+    finally:
+        logger.removeHandler(handler)
     assert "does not fit" in body["errors"]["beta"]
+    refused = [r.getMessage() for r in records if "refused" in r.getMessage()]
+    assert len(refused) == 1
+    assert refused[0].startswith("checkpoint beta refused:") and "41 cutters" in refused[0]
 
 
 def test_healthz_and_readyz(client, make_client, tmp_path):
