@@ -10,7 +10,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 MAX_CUTTERS = 1024
 MAX_TEXT = 2000
@@ -18,7 +18,18 @@ MAX_TEXT = 2000
 Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
 ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
-TbmId = Annotated[str, Field(min_length=1, max_length=128)]
+
+
+def no_nul(value: str | None) -> str | None:
+    # PostgreSQL text cannot hold U+0000: storing or even comparing with it is a driver error
+    # (a 500) while SQLite takes it; refused on both so that they answer alike.
+    if value is not None and "\x00" in value:
+        raise ValueError("must not contain the NUL character (U+0000)")
+    return value
+
+
+NoNul = AfterValidator(no_nul)
+TbmId = Annotated[str, Field(min_length=1, max_length=128), NoNul]
 Decision = Literal["accepted", "rejected", "modified"]
 RecommendedSource = Literal["model", "baseline"]
 
@@ -146,7 +157,7 @@ class Evaluation(PlanScore):
 
 
 class FeedbackCreate(_Body):
-    recommendation_id: str = Field(min_length=1, max_length=64)
+    recommendation_id: Annotated[str, NoNul] = Field(min_length=1, max_length=64)
     decision: Decision
     performed: PlanSpec | None = Field(
         None,
@@ -154,8 +165,8 @@ class FeedbackCreate(_Body):
         description="What was done instead; required when decision is 'modified', not allowed "
         "otherwise.",
     )
-    operator: str | None = Field(None, max_length=200)
-    comment: str | None = Field(None, max_length=MAX_TEXT)
+    operator: Annotated[str | None, NoNul] = Field(None, max_length=200)
+    comment: Annotated[str | None, NoNul] = Field(None, max_length=MAX_TEXT)
 
     # A field validator (not a model validator) so that the error names ``performed``.
     @field_validator("performed")

@@ -18,7 +18,7 @@ from app.core.logging import note_model
 from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
-from app.schemas import Decision, FeedbackCreate, FeedbackPage, FeedbackRead, PlanSpec
+from app.schemas import Decision, FeedbackCreate, FeedbackPage, FeedbackRead, NoNul, PlanSpec
 from tbmsim.actions import Move, Plan, PlanError
 
 router = APIRouter(prefix="/feedback", tags=["feedback"])
@@ -86,7 +86,7 @@ Since = Annotated[
     datetime | None, Query(description="Only feedback created at or after this time (ISO 8601).")
 ]
 Until = Annotated[datetime | None, Query(description="Only feedback created before this time.")]
-ShortText = Annotated[str | None, Query(max_length=200)]
+ShortText = Annotated[str | None, Query(max_length=200), NoNul]
 
 
 def _filter(

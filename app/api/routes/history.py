@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, selectinload
 from app.api.deps import DatabaseDep
 from app.api.errors import responses
 from app.db.models import Recommendation
+from app.schemas import NoNul
 
 router = APIRouter(prefix="/history", tags=["history"])
 
@@ -25,7 +26,9 @@ MAX_RECOMMENDATIONS = 200
 MAX_LIFE_POINTS = 1000
 MAX_TBMS = 200
 
-TbmQuery = Annotated[str, Query(min_length=1, max_length=128, description="Which machine.")]
+TbmQuery = Annotated[
+    str, Query(min_length=1, max_length=128, description="Which machine."), NoNul
+]
 
 
 class TbmSummary(BaseModel):
@@ -201,7 +204,7 @@ def list_tbms(database: DatabaseDep) -> list[TbmSummary]:
 )
 def list_recommendations(
     database: DatabaseDep,
-    tbm_id: Annotated[str | None, Query(min_length=1, max_length=128)] = None,
+    tbm_id: Annotated[str | None, Query(min_length=1, max_length=128), NoNul] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_RECOMMENDATIONS)] = 20,
 ) -> list[RecommendationRecord]:
     with database.reading() as session:

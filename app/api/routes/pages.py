@@ -186,9 +186,9 @@ def history_page(
         untagged = history.recent_recommendations(session, None, HISTORY_ROWS, untagged=True)
         if untagged:
             groups.append({"tbm_id": None, "rows": untagged})
-        series = (
-            history.life_series(session, selected, CHART_POINTS) if selected is not None else None
-        )
+        # No stored id holds a NUL (refused on input), and PostgreSQL errors on one in a query.
+        known = selected is not None and "\x00" not in selected
+        series = history.life_series(session, selected, CHART_POINTS) if known else None
     chart = line = None
     if series is not None and series.points:
         chart = _heatmap(series)
