@@ -25,6 +25,7 @@ log = logging.getLogger(__name__)
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 _WRITE_OPTION = "tbm_write"
+_MIGRATION_LOCK = 0x7B3C_C0DE  # any constant shared by every process of the service
 
 
 def make_engine(url: str) -> Engine:
@@ -105,7 +106,13 @@ def alembic_config() -> Config:
 def migrate(engine: Engine) -> None:
     """Bring the schema to the newest revision (a no-op when it is there already)."""
     config = alembic_config()
-    with engine.begin() as conn:
+    # Several service processes may start at once on one database. On SQLite a deferred
+    # transaction that reads the schema version and then writes is refused at once ("database
+    # is locked", busy timeout or not) when another process migrates: BEGIN IMMEDIATE waits for
+    # it instead. On PostgreSQL an advisory lock makes the others wait for the first to finish.
+    with engine.execution_options(**{_WRITE_OPTION: True}).begin() as conn:
+        if engine.dialect.name == "postgresql":
+            conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _MIGRATION_LOCK})
         config.attributes["connection"] = conn
         command.upgrade(config, "head")
     log.info("database schema at head (%s)", engine.dialect.name)
