@@ -22,7 +22,7 @@ from prometheus_fastapi_instrumentator import Instrumentator
 from app.api import errors
 from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core import limits
-from app.core.config import Settings, get_settings
+from app.core.config import Settings
 from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
@@ -93,8 +93,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-    # Routes read settings through get_settings; each app answers with its own.
-    app.dependency_overrides[get_settings] = lambda: settings
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(

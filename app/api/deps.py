@@ -8,16 +8,24 @@ from typing import Annotated
 from fastapi import Depends, HTTPException, Request, Security, status
 from fastapi.security import APIKeyHeader
 
-from app.core.config import Settings, get_settings
+from app.core.config import Settings
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
 from app.services.registry import ModelRegistry
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
-
 # The getters are async: FastAPI runs a plain ``def`` dependency in a worker thread, and a
 # thread handoff costs more than the whole recommendation on busy cores.
+
+
+async def get_app_settings(request: Request) -> Settings:
+    """The settings this app was built with (``create_app``), not the process-wide cached ones:
+    two apps in one process keep their own. Not done with ``app.dependency_overrides``: while
+    that mapping is non-empty FastAPI rebuilds every dependency of every request (about 2 ms)."""
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 
 async def get_database(request: Request) -> Database:
@@ -48,7 +56,7 @@ api_key_header = APIKeyHeader(
 )
 
 
-def require_api_key(
+async def require_api_key(
     settings: SettingsDep, api_key: Annotated[str | None, Security(api_key_header)]
 ) -> None:
     expected = settings.api_key

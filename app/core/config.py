@@ -1,7 +1,8 @@
 """Settings of the service, read from the environment (prefix ``TBM_``).
 
-``get_settings()`` is cached so that one process reads the environment once; ``create_app()``
-takes a fresh ``Settings()`` each call, and tests override the dependency.
+``create_app()`` reads a fresh ``Settings()`` each call (tests pass their own), and routes get the
+settings of their app (``app.api.deps.SettingsDep``). ``get_settings()`` is the cached,
+process-wide read for code outside an app: the Alembic command line.
 """
 
 from __future__ import annotations
