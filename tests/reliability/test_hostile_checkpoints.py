@@ -9,6 +9,7 @@ model, and ``POST /recommend`` must still give the same plan.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -137,7 +138,9 @@ def test_the_payload_is_live(tmp_path):
         with pytest.raises(pickle.UnpicklingError):
             torch.load(folder / "policy.pt", weights_only=True)
         assert not marker.exists()
-        torch.load(folder / "policy.pt", weights_only=False)
+        # The payload runs while unpickling; what torch does with the result does not matter.
+        with contextlib.suppress(Exception):
+            torch.load(folder / "policy.pt", weights_only=False)
         assert marker.exists(), name
 
 
