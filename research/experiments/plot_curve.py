@@ -1,0 +1,64 @@
+"""Learning curve of research.train runs: validation reward against wall time and steps, with
+the rules' scores on the same validation seeds as reference lines.
+
+    python -m research.experiments.plot_curve RUN_DIR [RUN_DIR ...] --out docs/learning_curve.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from research.train import load_rule  # noqa: E402
+from tbmsim.config import SiteConfig  # noqa: E402
+from tbmsim.evaluation import evaluate  # noqa: E402
+from tbmsim.policies import ThresholdRule  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", type=Path, nargs="+")
+    parser.add_argument("--out", type=Path, default=Path("docs/learning_curve.png"))
+    parser.add_argument("--rule-settings", type=Path, default=Path("research/results/rules.json"))
+    args = parser.parse_args(argv)
+    summaries = [json.loads((r / "summary.json").read_text()) for r in args.runs]
+    curves = [json.loads((r / "curve.json").read_text()) for r in args.runs]
+    config = SiteConfig().with_overrides(**summaries[0]["site_overrides"])
+    first, count = summaries[0]["validation_seeds"]
+    references = {
+        "threshold rule": evaluate(ThresholdRule(), config, count, first).reward.mean,
+        "urgency rule (demonstrator)": evaluate(
+            load_rule(config, args.rule_settings), config, count, first
+        ).reward.mean,
+    }
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for summary, curve in zip(summaries, curves, strict=True):
+        label = f"seed {summary['seed']}"
+        axes[0].plot([p["wall_s"] / 60 for p in curve], [p["validation"] for p in curve], "o-",
+                     label=label)
+        axes[1].plot([p["steps"] for p in curve], [p["validation"] for p in curve], "o-",
+                     label=label)
+    for ax in axes:
+        for (name, value), style in zip(references.items(), ("--", ":"), strict=True):
+            ax.axhline(value, color="k", linestyle=style, label=f"{name} {value:.1f}")
+        ax.set_ylim(bottom=max(min(p["validation"] for c in curves for p in c) - 2, 960))
+        ax.grid(alpha=0.3)
+    axes[0].set_xlabel("wall time [min] (2 shared CPU cores)")
+    axes[1].set_xlabel("environment strokes")
+    axes[0].set_ylabel(f"mean validation reward ({count} episodes)")
+    axes[1].legend(fontsize=8, loc="lower right")
+    fig.suptitle("Behaviour cloning + DAgger of the urgency rule (research.train)")
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    print(json.dumps({"out": str(args.out), "references": references}))
+
+
+if __name__ == "__main__":
+    main()
