@@ -140,6 +140,17 @@ class Advisor:
                 f"model proposed outward move(s) {listed}, which cannot be done; dropped"
             )
         plan = Plan(decoded.replace, tuple(m for m in decoded.moves if not m.outward))
+        onto: dict[int, list[int]] = {}
+        for m in plan.moves:
+            onto.setdefault(m.target, []).append(m.source)
+        for target, sources in sorted(onto.items()):
+            if len(sources) > 1:
+                # Rows run outermost first, so each later move takes the earlier one out again.
+                listed = ", ".join(str(i) for i in sorted(sources, reverse=True))
+                warnings.append(
+                    f"cutters {listed} are all moved onto position {target}; only the last "
+                    f"(from {min(sources)}) stays, the others are taken out again"
+                )
         scored = score_plan(life, plan, blocky_broken, config)
         warnings.extend(scored.warnings)
         do_nothing = score_plan(life, Plan(), blocky_broken, config)

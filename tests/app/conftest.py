@@ -6,6 +6,7 @@ Models (``models`` folder, ``DEFAULT`` names ``tiny-td3``):
 - ``small-replace``: a 5-cutter site, weights set so the plan is always "replace cutter 4".
 - ``small-idle``: the 5-cutter site, never acts.
 - ``small-history``: the 5-cutter site observing ``cutter_life`` and ``wear_last_stroke``.
+- ``small-crowded``: the 5-cutter site, moves cutters 4 and 3 both onto 1, and 2 onto 0.
 - ``idle``: the default site, never acts.
 """
 
@@ -108,6 +109,11 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         **_manifest_fields(
             "small-history", SMALL_SITE, observation_features=["cutter_life", "wear_last_stroke"]
         ),
+    )
+    save_checkpoint(
+        _fixed_plan_model(SMALL_N, {4: 1, 3: 1, 2: 0}),
+        root / "small-crowded",
+        **_manifest_fields("small-crowded", SMALL_SITE),
     )
     save_checkpoint(
         _fixed_plan_model(DEFAULT_N, {}, DEFAULT_N),

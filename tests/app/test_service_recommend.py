@@ -302,3 +302,16 @@ def test_a_body_that_is_not_utf8_is_422_not_400(client):
     )
     assert response.status_code == 422
     assert response.json()["detail"][0]["loc"] == ["body"]
+
+
+def test_several_moves_onto_one_position_are_flagged(client):
+    life = [0.2, 0.3, 0.9, 0.8, 0.7]
+    body = client.post("/recommend", json={"cutter_life": life, "model": "small-crowded"}).json()
+    assert body["move"] == [{"from": 2, "to": 0}, {"from": 3, "to": 1}, {"from": 4, "to": 1}]
+    # Outermost first: 4 goes onto 1, then 3 takes its place.
+    assert body["cutter_life_after"] == pytest.approx([0.9, 0.8, 1.0, 1.0, 1.0])
+    crowded = [w for w in body["warnings"] if "moved onto position" in w]
+    assert crowded == [
+        "cutters 4, 3 are all moved onto position 1; only the last (from 3) stays, the others "
+        "are taken out again"
+    ]
