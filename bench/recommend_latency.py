@@ -116,6 +116,7 @@ def time_calls(call, inputs: list, rounds: int) -> list[float]:
 
 
 def bare_forward(checkpoint: Checkpoint, lives: list[list[float]], rounds: int) -> dict:
+    n = checkpoint.n_cutters
     observations = [checkpoint.observe(np.asarray(life)) for life in lives]
     time_calls(checkpoint.predict, observations, 200)  # warm-up
     out = percentiles(time_calls(checkpoint.predict, observations, rounds))
@@ -138,11 +139,15 @@ def bare_forward(checkpoint: Checkpoint, lives: list[list[float]], rounds: int) 
 
         time_calls(sb3_predict, obs32, 100)
         result["sb3_predict"] = percentiles(time_calls(sb3_predict, obs32, rounds // 2))
-        same = all(
-            np.array_equal(sb3.predict(o, deterministic=True)[0], checkpoint.predict(o))
-            for o in obs32[:50]
-        )
-        result["plain_torch_equals_sb3_on_50_states"] = bool(same)
+        from tbmsim.actions import decode
+
+        pairs = [(sb3.predict(o, deterministic=True)[0], checkpoint.predict(o)) for o in obs32]
+        # SB3 rescales tanh's output to the action box, which moves the last float32 bit.
+        result["plain_torch_vs_sb3"] = {
+            "states": len(pairs),
+            "max_abs_difference": float(max(np.abs(a - b).max() for a, b in pairs)),
+            "same_decoded_plans": sum(decode(a, n) == decode(b, n) for a, b in pairs),
+        }
     except Exception as err:  # noqa: BLE001 - the comparison is extra information
         result["sb3_predict"] = f"not measured: {type(err).__name__}: {err}"
     return result
@@ -163,6 +168,12 @@ def fsync_cost_ms(folder: Path, rounds: int = 50) -> float:
         os.close(fd)
         path.unlink(missing_ok=True)
     return float(np.median(samples) * 1000)
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def free_port() -> int:
@@ -307,7 +318,13 @@ def main() -> int:
                 for i in range(args.requests)
             ]
             asyncio.run(run_clients(port, bodies[:200], clients))  # warm-up
-            scenarios.append(asyncio.run(run_clients(port, bodies, clients)))
+            cpu_before = cpu_seconds(server.pid)
+            scenario = asyncio.run(run_clients(port, bodies, clients))
+            # CPU the server spent per request: what the load on the shared cores cannot hide.
+            scenario["server_cpu_ms_per_request"] = (
+                (cpu_seconds(server.pid) - cpu_before) * 1000 / scenario["requests"]
+            )
+            scenarios.append(scenario)
             sent += 200 + args.requests
     finally:
         server.terminate()
@@ -368,7 +385,8 @@ def main() -> int:
     for s in scenarios:
         print(
             f"{s['clients']:>2} clients: p50 {s['p50_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, "
-            f"{s['requests_per_s']:.0f} req/s, statuses {s['statuses']}"
+            f"{s['requests_per_s']:.0f} req/s, server CPU {s['server_cpu_ms_per_request']:.2f} "
+            f"ms/request, statuses {s['statuses']}"
         )
     print(f"fsync in {database.parent}: p50 {fsync_ms:.2f} ms")
     print(f"GET /healthz floor: p50 {floor['p50_ms']:.2f} ms, {floor['requests_per_s']:.0f} req/s")
