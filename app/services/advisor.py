@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tbmsim.actions import Move, Plan, apply_plan, decode
+from tbmsim.actions import Plan, apply_plan, decode
 from tbmsim.checkpoint import Checkpoint
 from tbmsim.config import SiteConfig
 from tbmsim.policies import best_rule
@@ -175,6 +175,3 @@ class Advisor:
             recommended_source=source,
         )
 
-
-def plan_from_spec(replace: Sequence[int], moves: Sequence[tuple[int, int]]) -> Plan:
-    return Plan(tuple(int(i) for i in replace), tuple(Move(int(s), int(t)) for s, t in moves))
