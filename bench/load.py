@@ -1,0 +1,414 @@
+"""Loopback load on ``POST /recommend`` + ``POST /feedback`` at 1, 16 and 64 concurrent clients.
+
+    python bench/load.py [--models-dir models] [--model ID] [--stand-in] [--seconds 10]
+        [--clients 1,16,64] [--database-dir DIR] [--out bench/results/load.json]
+
+Starts ``uvicorn app.main:app`` on 127.0.0.1 (one worker, a fresh SQLite file, access log at
+INFO as in production) and, for each client count, runs that many keep-alive connections for
+``--seconds``: each asks for a recommendation and then records feedback on it (decisions in
+turn), so both write paths are loaded and every feedback refers to a stored recommendation.
+Per endpoint it reports p50/p90/p99 latency and throughput; errors are any answer other than
+200/201, a dropped connection or a request that took over 10 s. The server's resident memory
+(VmRSS from /proc; psutil is not installed) is read before and after each level, and at the
+end the rows in the database are counted against the acknowledgements, and the access log
+lines against the requests. The client runs in this process and shares the cores with the
+server; its cost is in the numbers. Nothing is asserted: the JSON says whether the targets
+(no errors, no memory growth) were met.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tbmsim.checkpoint import Checkpoint, scan_models  # noqa: E402
+from tbmsim.config import SiteConfig  # noqa: E402
+
+REQUEST_TIMEOUT_S = 10.0
+DECISIONS = ("accepted", "rejected", "accepted", "accepted")
+# Allocator and cache noise: a level is "no growth" when RSS rose by less than this.
+RSS_TOLERANCE_PCT = 5.0
+
+
+def percentiles(samples_s: list[float]) -> dict[str, float | int]:
+    if not samples_s:
+        return {"count": 0}
+    ms = np.asarray(samples_s) * 1000.0
+    return {
+        "count": len(samples_s),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p90_ms": float(np.percentile(ms, 90)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(ms.max()),
+    }
+
+
+def vm_rss_kib(pid: int) -> int | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def make_stand_in(folder: Path) -> Checkpoint:
+    """An untrained TD3 of the cpu-td3 preset's size: latency does not depend on the weights."""
+    from stable_baselines3 import TD3
+
+    from tbmsim.checkpoint import save_checkpoint
+    from tbmsim.env import CutterChangingEnv
+    from trainer.presets import load_preset
+
+    name, preset = load_preset("cpu-td3")
+    env = CutterChangingEnv()
+    model = TD3(
+        "MlpPolicy", env, seed=0, device="cpu", **preset.algorithm_kwargs(env.action_space.shape[0])
+    )
+    return save_checkpoint(
+        model,
+        folder / "stand-in-cpu-td3",
+        model_id="stand-in-cpu-td3",
+        net_arch=list(preset.net_arch),
+        critic_arch=list(preset.critic_arch or preset.net_arch),
+        activation=preset.activation,
+        site_config=SiteConfig().model_dump(),
+        preset=preset.model_dump(mode="json"),
+        preset_name=name,
+        seeds=[0],
+        timesteps=0,
+    )
+
+
+def pick_model(models_dir: Path, model_id: str | None) -> Checkpoint | None:
+    loaded, errors = scan_models(models_dir)
+    for folder, message in errors.items():
+        print(f"skipping {folder}: {message}", file=sys.stderr)
+    if model_id:
+        return loaded.get(model_id)
+    default = models_dir / "DEFAULT"
+    named = default.read_text().strip() if default.is_file() else ""
+    if named in loaded:
+        return loaded[named]
+    return max(loaded.values(), key=lambda c: c.manifest.created_at) if loaded else None
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            raise SystemExit(f"uvicorn exited with {server.returncode} before it was ready")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
+                if reply.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("uvicorn did not become ready in time")
+
+
+def post_bytes(port: int, path: str, body: dict) -> bytes:
+    payload = json.dumps(body).encode()
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+        f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
+    )
+    return head.encode() + payload
+
+
+async def read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split()[1])
+    length = next(
+        (int(h.split(":", 1)[1]) for h in lines[1:] if h.lower().startswith("content-length")),
+        0,
+    )
+    return status, await reader.readexactly(length)
+
+
+class Level:
+    """What the clients of one level saw."""
+
+    def __init__(self) -> None:
+        self.latency: dict[str, list[float]] = {"recommend": [], "feedback": []}
+        self.statuses: dict[str, dict[str, int]] = {"recommend": {}, "feedback": {}}
+        self.errors: dict[str, int] = {}
+        self.acked = {"recommend": 0, "feedback": 0}
+
+    def error(self, kind: str) -> None:
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+
+
+async def run_level(
+    port: int, clients: int, seconds: float, lives: list[list[float]], level: Level
+) -> float:
+    deadline = time.monotonic() + seconds
+
+    async def exchange(reader, writer, endpoint: str, data: bytes) -> tuple[int, bytes] | None:
+        start = time.perf_counter()
+        writer.write(data)
+        try:
+            status, body = await asyncio.wait_for(read_response(reader), REQUEST_TIMEOUT_S)
+        except TimeoutError:
+            level.error(f"{endpoint}: timeout")
+            return None
+        level.latency[endpoint].append(time.perf_counter() - start)
+        counts = level.statuses[endpoint]
+        counts[str(status)] = counts.get(str(status), 0) + 1
+        return status, body
+
+    async def client(index: int) -> None:
+        turn = index
+        while time.monotonic() < deadline:
+            try:
+                reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            except OSError:
+                level.error("connect")
+                await asyncio.sleep(0.1)
+                continue
+            try:
+                while time.monotonic() < deadline:
+                    turn += 1
+                    life = lives[turn % len(lives)]
+                    body = {"cutter_life": life, "tbm_id": f"LOAD-{index}", "stroke": turn}
+                    answer = await exchange(
+                        reader, writer, "recommend", post_bytes(port, "/recommend", body)
+                    )
+                    if answer is None:
+                        break
+                    status, payload = answer
+                    if status != 200:
+                        level.error(f"recommend: HTTP {status}")
+                        continue
+                    level.acked["recommend"] += 1
+                    feedback = {
+                        "recommendation_id": json.loads(payload)["recommendation_id"],
+                        "decision": DECISIONS[turn % len(DECISIONS)],
+                        "operator": f"load client {index}",
+                    }
+                    answer = await exchange(
+                        reader, writer, "feedback", post_bytes(port, "/feedback", feedback)
+                    )
+                    if answer is None:
+                        break
+                    if answer[0] != 201:
+                        level.error(f"feedback: HTTP {answer[0]}")
+                        continue
+                    level.acked["feedback"] += 1
+            except (OSError, asyncio.IncompleteReadError, ValueError):
+                level.error("connection dropped")
+            finally:
+                writer.close()
+
+    start = time.perf_counter()
+    await asyncio.gather(*(client(i) for i in range(clients)))
+    return time.perf_counter() - start
+
+
+def states(n_cutters: int, count: int, seed: int) -> list[list[float]]:
+    rng = np.random.default_rng(seed)
+    life = rng.uniform(0.0, 1.0, (count, n_cutters))
+    life[life < 0.05] = 0.0
+    return [[round(float(v), 6) for v in row] for row in life]
+
+
+def stop(server: subprocess.Popen) -> None:
+    if server.poll() is None:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(timeout=10)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models-dir", type=Path, default=ROOT / "models")
+    parser.add_argument("--model", help="model id (default: models/DEFAULT, else the newest)")
+    parser.add_argument("--stand-in", action="store_true",
+                        help="serve an untrained cpu-td3-sized checkpoint if none is found")
+    parser.add_argument("--seconds", type=float, default=10.0, help="duration of each level")
+    parser.add_argument("--warmup-seconds", type=float, default=2.0)
+    parser.add_argument("--clients", default="1,16,64", help="comma-separated client counts")
+    parser.add_argument("--database-dir", type=Path, help="folder of the SQLite file")
+    parser.add_argument("--log-level", default="INFO", choices=["INFO", "WARNING"],
+                        help="WARNING drops the access lines, to see what they cost")
+    parser.add_argument("--out", type=Path, default=ROOT / "bench/results/load.json")
+    args = parser.parse_args()
+    if not 0 < args.seconds <= 120 or not 0 <= args.warmup_seconds <= 30:
+        parser.error("--seconds must be in (0, 120] and --warmup-seconds in [0, 30]")
+    levels = [int(c) for c in args.clients.split(",")]
+    if not levels or any(c < 1 or c > 256 for c in levels):
+        parser.error("--clients: counts between 1 and 256")
+
+    load_before = os.getloadavg()[0]
+    work = Path(tempfile.mkdtemp(prefix="load-bench-"))
+    checkpoint = pick_model(args.models_dir, args.model)
+    models_dir, stand_in = args.models_dir, False
+    if checkpoint is None:
+        if not args.stand_in:
+            print(f"error: no loadable model in {args.models_dir} (--stand-in)", file=sys.stderr)
+            return 2
+        models_dir = work / "models"
+        checkpoint = make_stand_in(models_dir)
+        stand_in = True
+    lives = states(checkpoint.n_cutters, 512, seed=3_000_000)
+    database = (args.database_dir or work) / f"load-{os.getpid()}.sqlite"
+    log_path = work / "server.log"
+    port = free_port()
+    env = {
+        **os.environ,
+        "TBM_MODELS_DIR": str(models_dir),
+        "TBM_DATABASE_URL": f"sqlite:///{database}",
+        "TBM_ACTIVE_MODEL": checkpoint.model_id,
+        "TBM_LOG_LEVEL": args.log_level,
+    }
+    env.pop("TBM_API_KEY", None)
+    with log_path.open("wb") as log:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
+             "--port", str(port), "--workers", "1", "--no-access-log"],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )
+    results = []
+    totals = {"recommend": 0, "feedback": 0, "requests": 0}
+    try:
+        wait_ready(port, server)
+        rss_ready = vm_rss_kib(server.pid)
+        for clients in levels:
+            warm = Level()
+            asyncio.run(run_level(port, clients, args.warmup_seconds, lives, warm))
+            level = Level()
+            rss_start = vm_rss_kib(server.pid)
+            wall = asyncio.run(run_level(port, clients, args.seconds, lives, level))
+            rss_end = vm_rss_kib(server.pid)
+            for seen in (warm, level):
+                for endpoint in ("recommend", "feedback"):
+                    totals[endpoint] += seen.acked[endpoint]
+                    totals["requests"] += len(seen.latency[endpoint])
+                    totals["requests"] += sum(
+                        v for k, v in seen.errors.items() if k == f"{endpoint}: timeout"
+                    )
+            growth = None
+            if rss_start and rss_end:
+                growth = 100.0 * (rss_end - rss_start) / rss_start
+            answered = sum(len(v) for v in level.latency.values())
+            results.append({
+                "clients": clients,
+                "seconds": wall,
+                "requests": answered,
+                "requests_per_s": answered / wall,
+                "plans_with_feedback_per_s": level.acked["feedback"] / wall,
+                "recommend": {**percentiles(level.latency["recommend"]),
+                              "per_s": len(level.latency["recommend"]) / wall,
+                              "statuses": level.statuses["recommend"]},
+                "feedback": {**percentiles(level.latency["feedback"]),
+                             "per_s": len(level.latency["feedback"]) / wall,
+                             "statuses": level.statuses["feedback"]},
+                "errors": sum(level.errors.values()),
+                "errors_by_kind": level.errors,
+                "warmup_errors": sum(warm.errors.values()),
+                "server_rss_kib": {"start": rss_start, "end": rss_end,
+                                   "growth_pct": growth},
+            })
+        rss_final = vm_rss_kib(server.pid)
+    finally:
+        stop(server)
+    with sqlite3.connect(database) as conn:
+        rows = {
+            table: conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]
+            for table in ("recommendations", "feedback")
+        }
+    access = [line for line in log_path.read_text().splitlines() if '"app.access"' in line]
+    load_lines = sum('"/recommend"' in line or '"/feedback"' in line for line in access)
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{database}{suffix}").unlink(missing_ok=True)
+
+    errors = sum(r["errors"] + r["warmup_errors"] for r in results)
+    result = {
+        "benchmark": "POST /recommend then POST /feedback per client, uvicorn 1 worker, loopback",
+        "command": "python bench/load.py " + " ".join(sys.argv[1:]),
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": {
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cpu_count": os.cpu_count(),
+            # The cores are shared with other people's jobs; this says how busy they were.
+            "load_average_1min_before": load_before,
+            "load_average_1min_after": os.getloadavg()[0],
+        },
+        "model": {"id": checkpoint.model_id, "algorithm": checkpoint.algorithm,
+                  "net_arch": checkpoint.manifest.net_arch, "n_cutters": checkpoint.n_cutters,
+                  "untrained_stand_in": stand_in},
+        "database": "SQLite WAL, synchronous=FULL (durable on commit)",
+        "log_level": args.log_level,
+        "seconds_per_level": args.seconds,
+        "warmup_seconds_per_level": args.warmup_seconds,
+        "levels": results,
+        "server_rss_kib": {"ready": rss_ready, "end": rss_final},
+        "stored": {
+            "acknowledged": {"recommendations": totals["recommend"],
+                             "feedback": totals["feedback"]},
+            "rows": rows,
+            "all_stored": rows == {"recommendations": totals["recommend"],
+                                   "feedback": totals["feedback"]},
+        },
+        "access_log": {"requests_sent": totals["requests"], "lines": load_lines,
+                       "one_line_per_request": load_lines == totals["requests"]
+                       if args.log_level == "INFO" else None},
+        "targets": {
+            "zero_errors": errors == 0,
+            "rss_growth_below_pct": RSS_TOLERANCE_PCT,
+            "no_rss_growth": all(
+                r["server_rss_kib"]["growth_pct"] is not None
+                and r["server_rss_kib"]["growth_pct"] < RSS_TOLERANCE_PCT
+                for r in results
+            ),
+        },
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    for r in results:
+        print(
+            f"{r['clients']:>3} clients: {r['requests_per_s']:.0f} req/s; recommend p50 "
+            f"{r['recommend'].get('p50_ms', float('nan')):.2f} ms p99 "
+            f"{r['recommend'].get('p99_ms', float('nan')):.2f} ms; feedback p50 "
+            f"{r['feedback'].get('p50_ms', float('nan')):.2f} ms p99 "
+            f"{r['feedback'].get('p99_ms', float('nan')):.2f} ms; errors {r['errors']}; "
+            f"RSS {r['server_rss_kib']['start']} -> {r['server_rss_kib']['end']} KiB"
+        )
+    print(f"stored {rows} of {result['stored']['acknowledged']}; access lines {load_lines} for "
+          f"{totals['requests']} requests; wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
