@@ -56,8 +56,16 @@ class _Rule(BaseModel):
         )
         return f"{self.kind}({params})" if params else self.kind
 
+    #: True when the rule reads the last stroke (feed it with :meth:`remember`).
+    uses_history: ClassVar[bool] = False
+
     def reset(self) -> None:
         pass
+
+    def remember(self, life_after_last_plan: np.ndarray) -> None:
+        """Tell the rule the state right after the plan that was really carried out last
+        stroke (a service hands it the machine's previous state; rules without memory ignore
+        it)."""
 
 
 class NeverAct(_Rule):
@@ -148,11 +156,15 @@ class WearForecastRule(_Rule):
     )
     y: float = Field(0.0, ge=0, le=1, description="Also replace every cutter below y.")
 
-    # The state this rule left after its last plan, to read the last stroke's wear from.
+    uses_history: ClassVar[bool] = True
+    # The state after the last plan, to read the last stroke's wear from.
     _after: np.ndarray | None = PrivateAttr(default=None)
 
     def reset(self) -> None:
         self._after = None
+
+    def remember(self, life_after_last_plan: np.ndarray) -> None:
+        self._after = np.asarray(life_after_last_plan, dtype=np.float64).copy()
 
     def __call__(self, observation: np.ndarray) -> Plan:
         life = np.asarray(observation, dtype=np.float64)

@@ -102,17 +102,15 @@ class Advisor:
 
     @property
     def rule_uses_history(self) -> bool:
-        return "_after" in (self._rule.__pydantic_private__ or {})
+        return self._rule.uses_history
 
     def rule_plan(self, life: np.ndarray, previous_after: np.ndarray | None = None) -> Plan:
         # A private copy per call: some rules keep the last stroke's state, and requests run
         # concurrently.
         rule = self._rule.model_copy()
         rule.reset()
-        if previous_after is not None and self.rule_uses_history:
-            # The wear-forecast rule reads the last stroke's wear from the state it left after
-            # its previous plan; tbmsim has no public way to hand it the machine's real one.
-            rule._after = np.asarray(previous_after, dtype=np.float64)  # type: ignore[attr-defined]
+        if previous_after is not None:
+            rule.remember(previous_after)
         plan = rule(life)
         if not isinstance(plan, Plan):
             plan = decode(np.asarray(plan), life.shape[0])

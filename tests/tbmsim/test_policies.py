@@ -117,3 +117,17 @@ def test_rule_settings_file_is_loadable_and_best_rule_is_a_rule(tmp_path):
     assert best_rule(tmp_path / "missing.yaml") == ThresholdRule(x=0.0, k=0, y=0.5)
     with pytest.raises(ValueError, match="unknown rule"):
         make_rule("clairvoyant")
+
+
+def test_remember_hands_the_forecast_rule_the_machines_last_state():
+    rule = WearForecastRule(x=0.0, horizon=10)
+    assert rule.uses_history and not ThresholdRule.uses_history
+    previous = np.linspace(1.0, 0.5, 41)
+    worn = previous - np.arange(41) * 0.002
+    worn[5] = 0.0
+    rule.reset()
+    rule.remember(previous)
+    assert 40 in rule(worn).replace
+    rule.reset()  # without history it has no wear rate: only the broken cutter
+    assert rule(worn).replace == (5,)
+    ThresholdRule().remember(previous)  # a rule without memory accepts and ignores it
