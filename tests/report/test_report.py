@@ -252,3 +252,15 @@ def test_two_runs_with_one_model_id_get_separate_figures(sources, tmp_path):
     assert (out / "fig09-training-status-ppo-tiny-2.png").is_file()
     paths = pd.read_csv(out / "fig07-learning-paths-PPO.csv")
     assert sorted(paths["path"].unique()) == ["ppo-tiny", "ppo-tiny-2"]
+
+
+def test_study_figures_leave_the_matplotlib_style_alone(sources, tmp_path):
+    import matplotlib
+
+    from trainer.report.sources import StudySource
+    from trainer.report.studies import study_figures
+
+    before = dict(matplotlib.rcParams)
+    assert len(study_figures(StudySource(sources.storage, sources.study), tmp_path)) == 3
+    assert matplotlib.rcParams["axes.facecolor"] == before["axes.facecolor"]
+    assert matplotlib.rcParams["axes.prop_cycle"] == before["axes.prop_cycle"]

@@ -48,6 +48,13 @@ def _algorithm(study: optuna.Study) -> str:
 
 
 def study_figures(source: StudySource, out: Path) -> list[Artifact]:
+    # Optuna's plots switch matplotlib to the ggplot style for good; the figures drawn after
+    # them must keep the default look.
+    with plt.rc_context():
+        return _study_figures(source, out)
+
+
+def _study_figures(source: StudySource, out: Path) -> list[Artifact]:
     study = _load(source)
     from optuna.visualization.matplotlib import plot_optimization_history, plot_parallel_coordinate
 
