@@ -1,11 +1,13 @@
 """One writer process of the durability test (run as a script, not collected by pytest).
 
-    python feedback_writer.py --ports 8001,8002 --writer 3 --seconds 8 --max-ops 300 --out f
+    python feedback_writer.py --ports 8001,8002 --writer 3 --seconds 60 --max-ops 400 \
+        --n-cutters 41 --stop-file STOP --out f
 
-Until the time or the operation count runs out it asks ``POST /recommend`` for a plan and
-records ``POST /feedback`` on it, round-robin over the servers. Every acknowledged write (200
-for a recommendation, 201 for feedback) is appended to ``--out`` as one JSON line at once, so
-what the test later looks for in the database is exactly what a client was told was stored.
+Until ``--stop-file`` appears, or the time or the operation count runs out, it asks
+``POST /recommend`` for a plan and records ``POST /feedback`` on it, round-robin over the
+servers. Every acknowledged write (200 for a recommendation, 201 for feedback) is appended to
+``--out`` as one JSON line at once, so what the test later looks for in the database is exactly
+what a client was told was stored.
 Refused connections and timeouts (the server being killed) are counted and retried on the next
 server after a short pause; any other answer is an error and ends the process with status 1.
 """
@@ -17,6 +19,7 @@ import json
 import random
 import sys
 import time
+from pathlib import Path
 
 import httpx
 
@@ -28,9 +31,11 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, required=True)
     parser.add_argument("--max-ops", type=int, required=True)
     parser.add_argument("--n-cutters", type=int, required=True)
+    parser.add_argument("--stop-file", required=True)
     parser.add_argument("--out", required=True)
     args = parser.parse_args()
     ports = [int(p) for p in args.ports.split(",")]
+    stop_file = Path(args.stop_file)
     rng = random.Random(args.writer)
     deadline = time.monotonic() + args.seconds
     transport_errors = 0
@@ -55,7 +60,7 @@ def main() -> int:
             out.write(json.dumps({**fields, "t": time.time()}) + "\n")
             out.flush()
 
-        while done < args.max_ops and time.monotonic() < deadline:
+        while done < args.max_ops and time.monotonic() < deadline and not stop_file.exists():
             life = [round(rng.uniform(0.05, 1.0), 4) for _ in range(args.n_cutters)]
             answer = post("/recommend", {"cutter_life": life, "tbm_id": f"W{args.writer}"})
             if answer is None:

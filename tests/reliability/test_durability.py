@@ -30,9 +30,11 @@ from sqlalchemy import create_engine, text
 
 WRITER = Path(__file__).with_name("feedback_writer.py")
 WRITERS = 4
-WRITE_SECONDS = 6.0
+# Bounds only: the writers stop once enough writes went through after the restart.
+WRITE_SECONDS = 60.0
 MAX_OPS = 400
 ACKS_BEFORE_KILL = 40
+ACKS_AFTER_RESTART = 40
 
 
 def _acks(files: list[Path]) -> list[dict]:
@@ -43,10 +45,10 @@ def _acks(files: list[Path]) -> list[dict]:
     return lines
 
 
-def _wait_for_acks(files: list[Path], count: int, timeout: float) -> None:
+def _wait_for_acks(files: list[Path], count: int, timeout: float, after: float = 0.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if sum(a["kind"] == "feedback" for a in _acks(files)) >= count:
+        if sum(a["kind"] == "feedback" and a["t"] > after for a in _acks(files)) >= count:
             return
         time.sleep(0.1)
     raise AssertionError(f"fewer than {count} feedback writes acknowledged in {timeout} s")
@@ -80,6 +82,7 @@ def test_acknowledged_writes_survive_sigkill_of_a_server(
     servers = [start_server(port, backend_url, models, logs[i]) for i, port in enumerate(ports)]
     writers: list[subprocess.Popen] = []
     out = [tmp_path / f"writer-{i}.jsonl" for i in range(WRITERS)]
+    stop_file = tmp_path / "STOP"
     killed_at = restarted_at = None
     try:
         for port, server in zip(ports, servers, strict=True):
@@ -90,7 +93,7 @@ def test_acknowledged_writes_survive_sigkill_of_a_server(
                     [sys.executable, str(WRITER), "--ports", ",".join(map(str, ports)),
                      "--writer", str(i), "--seconds", str(WRITE_SECONDS),
                      "--max-ops", str(MAX_OPS), "--n-cutters", str(DEFAULT_N),
-                     "--out", str(out[i])],
+                     "--stop-file", str(stop_file), "--out", str(out[i])],
                 )
             )
         _wait_for_acks(out, ACKS_BEFORE_KILL, timeout=30)
@@ -102,8 +105,10 @@ def test_acknowledged_writes_survive_sigkill_of_a_server(
         servers[0] = start_server(ports[0], backend_url, models, logs[0])
         wait_ready(ports[0], servers[0])
         restarted_at = time.time()
+        _wait_for_acks(out, ACKS_AFTER_RESTART, timeout=30, after=restarted_at)
+        stop_file.touch()
         for writer in writers:
-            writer.wait(timeout=WRITE_SECONDS + 60)
+            writer.wait(timeout=60)
     finally:
         for writer in writers:
             if writer.poll() is None:

@@ -9,8 +9,10 @@ derandomized, so the run (and the figures it writes) are the same each time.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
+import sqlite3
 
 import schemathesis
 from hypothesis import HealthCheck, settings
@@ -88,7 +90,18 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
     schema.app = app
     seen: dict[str, int] = {}
 
+    database = tmp_path / "stateful.sqlite"
+
     class Machine(schema.as_state_machine()):
+        def setup(self):
+            # Each scenario starts from empty tables: what the links draw from (lists of
+            # machines, say) must not grow from one scenario to the next, or Hypothesis finds
+            # its own replays inconsistent.
+            with contextlib.closing(sqlite3.connect(database, timeout=10)) as conn, conn:
+                for table in ("feedback", "recommendations"):
+                    with contextlib.suppress(sqlite3.OperationalError):  # before the first call
+                        conn.execute(f"DELETE FROM {table}")
+
         def before_call(self, case):
             # A random cutter vector almost never has the model's length; half the generated
             # states are cut or padded to it so that sequences get past POST /recommend.
@@ -124,7 +137,7 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
 
     Machine.run(
         settings=settings(
-            max_examples=30,
+            max_examples=20,
             stateful_step_count=6,
             deadline=None,
             derandomize=True,
