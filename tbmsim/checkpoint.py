@@ -400,8 +400,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()
     ):
         raise CheckpointError(f"{weights_path}: expected a mapping of names to tensors")
-    weights = {k: v.detach().to(torch.float32) if v.is_floating_point() else v
-               for k, v in weights.items()}
+    weights = {
+        k: v.detach().to(torch.float32) if v.is_floating_point() else v for k, v in weights.items()
+    }
     try:
         networks = _build_networks(manifest, weights)
     except (KeyError, ValueError, RuntimeError) as err:
