@@ -251,7 +251,13 @@ def episode_decisions(
                      edgecolors="tab:purple", s=size, lw=1,
                      label="moved (circle: old position, line to the new one)")
         ax_h.scatter(moves[:, 0], moves[:, 2], marker="_", color="tab:purple", s=size)
-    if replaced or len(moves):
+    # Outward moves change nothing but are penalised as moves: an agent can be busy with them.
+    wrong = [(s, i) for s in range(lo, hi) for i in record.infos[s]["wrong_moved"]]
+    if wrong:
+        xs, ys = zip(*wrong, strict=True)
+        ax_h.scatter(xs, ys, marker="s", facecolors="none", edgecolors="0.25", s=size * 0.6,
+                     lw=0.8, label="invalid outward move (no change, penalised as a move)")
+    if replaced or len(moves) or wrong:
         ax_h.legend(fontsize=8, loc="upper right", framealpha=0.9)
     ax_h.set_xlabel("stroke [-] (one stroke = "
                     f"{checkpoint.site_config.stroke_length:g} m of advance)")
@@ -266,8 +272,9 @@ def episode_decisions(
         fig, table, out, stem,
         section="Fig. 10: decisions in one episode", title=title,
         caption=f"Life of each cutter (rows) over strokes {lo}-{hi - 1}, with the cutters "
-        "replaced (x) and moved (circle at the old position, line to the new one); the reward per "
-        "stroke above.",
+        "replaced (x), moved (circle at the old position, line to the new one) and asked to move "
+        "outwards (square: invalid, nothing changes, but the reward counts it as a move); the "
+        "reward per stroke above.",
         source=source,
     )]
     life_title = (f"{checkpoint.model_id} ({checkpoint.algorithm}), episode seed {record.seed}, "
