@@ -301,9 +301,23 @@ class Checkpoint:
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():
             action = self._networks.actor(obs)[0].numpy()
+        low, high = self._action_low, self._action_high
         if self._networks.clip_actions:
-            action = np.clip(action, -1.0, 1.0)
+            action = np.clip(action, low, high)
+        else:
+            # SB3 maps a squashed (tanh) output back to the box with this float32 arithmetic;
+            # doing the same keeps the actions bit-identical, so no 0.9 threshold or argmax tie
+            # decodes differently from SB3's predict.
+            action = low + (0.5 * (action + 1.0) * (high - low))
         return action.astype(np.float32)
+
+    @property
+    def _action_low(self) -> np.ndarray:
+        return np.full(self.action_size, -1.0, dtype=np.float32)
+
+    @property
+    def _action_high(self) -> np.ndarray:
+        return np.full(self.action_size, 1.0, dtype=np.float32)
 
     def q_value(self, observation: np.ndarray, action: np.ndarray | None = None) -> float | None:
         """Q(s, a) of the first critic (TD3, DDPG, SAC) or V(s) of the value net (PPO, A2C)."""

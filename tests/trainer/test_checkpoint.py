@@ -85,7 +85,7 @@ def test_round_trip_predicts_like_sb3(trained, algorithm, small_site):
         ours = checkpoint.predict(checkpoint.observe(obs))
         theirs, _ = model.predict(obs, deterministic=True)
         assert ours.shape == (25,) and ours.dtype == np.float32
-        np.testing.assert_allclose(ours, theirs, atol=1e-6, rtol=0)
+        np.testing.assert_array_equal(ours, theirs)  # bit-identical: same decoded plan
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
