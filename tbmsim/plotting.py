@@ -97,7 +97,9 @@ def plot_episode(
     ax_total = fig.add_subplot(grid[3, 1])
     ax_total.bar([0], [record.rewards[lo:hi].sum()], color="k")
     ax_total.set_xticks([0], ["total"])
-    ax_total.set_ylabel("episode reward")
+    ax_total.set_ylabel(
+        "episode reward" if (lo, hi) == (0, n_s) else f"reward, strokes {lo}-{hi - 1}"
+    )
     ax_total.yaxis.set_label_position("right")
     fig.suptitle(title or f"Episode seed {record.seed}: total reward {record.total_reward:.1f}")
     return _save(fig, path)
