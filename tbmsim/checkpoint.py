@@ -17,6 +17,7 @@ import hashlib
 import json
 import os
 import re
+import stat
 import subprocess
 import tempfile
 from dataclasses import dataclass, field
@@ -50,6 +51,7 @@ __all__ = [
 ]
 
 MANIFEST_FILE = "manifest.json"
+MAX_MANIFEST_BYTES = 1 << 20
 MODEL_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
 # Observation blocks a checkpoint may be trained on, each ``n_cutters`` values long.
 OBSERVATION_FEATURES: dict[str, str] = {
@@ -355,11 +357,23 @@ def read_manifest(path: str | Path) -> Manifest:
     path = Path(path)
     manifest_path = path / MANIFEST_FILE if path.is_dir() else path
     try:
-        text = manifest_path.read_text(encoding="utf-8")
+        # A FIFO would block the scan forever and /dev/zero would fill the memory: only a
+        # regular file of a manifest's size is read, and no more than that is read from it.
+        info = manifest_path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise CheckpointError(f"{manifest_path}: not a regular file")
+        if info.st_size > MAX_MANIFEST_BYTES:
+            raise CheckpointError(
+                f"{manifest_path}: {info.st_size} bytes, more than {MAX_MANIFEST_BYTES}"
+            )
+        with manifest_path.open("rb") as handle:
+            text = handle.read(MAX_MANIFEST_BYTES + 1).decode("utf-8")
     except FileNotFoundError:
         raise CheckpointError(f"{manifest_path}: no such file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise CheckpointError(f"{manifest_path}: cannot read: {err}") from None
+    if len(text) > MAX_MANIFEST_BYTES:
+        raise CheckpointError(f"{manifest_path}: grew past {MAX_MANIFEST_BYTES} bytes while read")
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as err:

@@ -185,3 +185,21 @@ def test_wrong_shapes_and_broken_manifests_are_refused(
     assert "not valid JSON" in listing["errors"]["bad-truncated-manifest"]
     _check_still_serving(client, plan_before)
     figures("hostile_manifests", {"cases": folders, "refused": len(folders)})
+
+
+def test_manifests_that_are_not_plain_files_do_not_hang_the_reload(models, make_app, figures):
+    """A FIFO blocked the scan forever and a link to /dev/zero read until memory ran out."""
+    client = make_app(models_dir=models, api_key=API_KEY)
+    plan_before = client.post("/recommend", json=STATE).json()
+    for name in ("fifo", "dev-zero", "huge"):
+        (models / f"odd-{name}").mkdir()
+    os.mkfifo(models / "odd-fifo" / "manifest.json")
+    (models / "odd-dev-zero" / "manifest.json").symlink_to("/dev/zero")
+    with (models / "odd-huge" / "manifest.json").open("wb") as handle:
+        handle.truncate(64 << 20)  # sparse: 64 MiB that take no disk
+    listing = client.post("/models/reload", headers=KEY).json()
+    assert "not a regular file" in listing["errors"]["odd-fifo"]
+    assert "not a regular file" in listing["errors"]["odd-dev-zero"]
+    assert "more than 1048576" in listing["errors"]["odd-huge"]
+    _check_still_serving(client, plan_before)
+    figures("hostile_odd_manifests", {"cases": ["fifo", "dev-zero", "huge"], "refused": 3})
