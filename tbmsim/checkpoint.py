@@ -367,13 +367,14 @@ def read_manifest(path: str | Path) -> Manifest:
                 f"{manifest_path}: {info.st_size} bytes, more than {MAX_MANIFEST_BYTES}"
             )
         with manifest_path.open("rb") as handle:
-            text = handle.read(MAX_MANIFEST_BYTES + 1).decode("utf-8")
+            data = handle.read(MAX_MANIFEST_BYTES + 1)
+        if len(data) > MAX_MANIFEST_BYTES:
+            raise CheckpointError(f"{manifest_path}: grew past {MAX_MANIFEST_BYTES} bytes")
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise CheckpointError(f"{manifest_path}: no such file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise CheckpointError(f"{manifest_path}: cannot read: {err}") from None
-    if len(text) > MAX_MANIFEST_BYTES:
-        raise CheckpointError(f"{manifest_path}: grew past {MAX_MANIFEST_BYTES} bytes while read")
     try:
         raw = json.loads(text)
     except json.JSONDecodeError as err:
