@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hmac
+from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Security, status
@@ -44,10 +45,26 @@ async def get_writer(request: Request) -> RecommendationWriter:
     return request.app.state.writer
 
 
+@dataclass(frozen=True, slots=True)
+class RecommendServices:
+    database: Database
+    registry: ModelRegistry
+    advisor: Advisor
+    writer: RecommendationWriter
+
+
+async def get_recommend_services(request: Request) -> RecommendServices:
+    """All that ``POST /recommend`` needs in one dependency: FastAPI solves each dependency per
+    request (a recursive walk with its own bookkeeping), and the hot route had four."""
+    state = request.app.state
+    return RecommendServices(state.database, state.registry, state.advisor, state.writer)
+
+
 DatabaseDep = Annotated[Database, Depends(get_database)]
 WriterDep = Annotated[RecommendationWriter, Depends(get_writer)]
 RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
 AdvisorDep = Annotated[Advisor, Depends(get_advisor)]
+RecommendServicesDep = Annotated[RecommendServices, Depends(get_recommend_services)]
 
 api_key_header = APIKeyHeader(
     name="X-API-Key",

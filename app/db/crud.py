@@ -8,7 +8,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Select, bindparam, func, select
+from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.orm import Session, aliased
 
 from app.db.models import Feedback, Recommendation
@@ -47,7 +47,9 @@ def _latest_for_machine() -> Select[Any]:
 _LATEST_FOR_MACHINE = _latest_for_machine()
 
 
-def previous_life_after(session: Session, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+def previous_life_after(
+    session: Session | Connection, tbm_id: str, n_cutters: int
+) -> np.ndarray | None:
     """Life of each cutter after what was done at the machine's last recommendation.
 
     What was done is the operator's ``performed`` plan when the latest feedback says

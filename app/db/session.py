@@ -1,9 +1,12 @@
 """Engines, sessions and start-up migrations for SQLite and PostgreSQL.
 
-SQLite runs in WAL mode with ``synchronous=FULL`` (a committed row survives a power cut) and a
-busy timeout, so concurrent writers wait instead of failing. Write transactions start with
-``BEGIN IMMEDIATE``: a deferred transaction that reads first and then writes can be refused at
-once with "database is locked" when another writer got in between, busy timeout or not.
+SQLite runs in WAL mode with ``synchronous=FULL`` by default (a committed row survives a power
+cut) and a busy timeout, so concurrent writers wait instead of failing. ``synchronous=NORMAL``
+(``TBM_SQLITE_SYNCHRONOUS``) skips the fsync of each commit: in WAL mode a committed row then
+survives a crash of the process but not a power cut or a crash of the operating system. Write
+transactions start with ``BEGIN IMMEDIATE``: a deferred transaction that reads first and then
+writes can be refused at once with "database is locked" when another writer got in between, busy
+timeout or not.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import Connection, Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -26,10 +29,13 @@ log = logging.getLogger(__name__)
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 _WRITE_OPTION = "tbm_write"
 _MIGRATION_LOCK = 0x7B3C_C0DE  # any constant shared by every process of the service
+SQLITE_SYNCHRONOUS = ("FULL", "NORMAL")
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
     """An engine for ``url``; SQLite files get their folder created and the pragmas above."""
+    if sqlite_synchronous not in SQLITE_SYNCHRONOUS:
+        raise ValueError(f"sqlite_synchronous must be one of {SQLITE_SYNCHRONOUS}")
     parsed = make_url(url)
     if parsed.get_backend_name() != "sqlite":
         return create_engine(url, pool_pre_ping=True)
@@ -46,7 +52,7 @@ def make_engine(url: str) -> Engine:
         dbapi_connection.isolation_level = None
         cursor = dbapi_connection.cursor()
         cursor.execute("PRAGMA journal_mode=WAL")
-        cursor.execute("PRAGMA synchronous=FULL")
+        cursor.execute(f"PRAGMA synchronous={sqlite_synchronous}")
         cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
         cursor.execute("PRAGMA foreign_keys=ON")
         cursor.close()
@@ -62,13 +68,12 @@ def make_engine(url: str) -> Engine:
 class Database:
     """The service's engine with one session factory for reads and one for writes."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, sqlite_synchronous: str = "FULL") -> None:
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, sqlite_synchronous)
+        self._write_engine = self.engine.execution_options(**{_WRITE_OPTION: True})
         self._read = sessionmaker(self.engine, expire_on_commit=False)
-        self._write = sessionmaker(
-            self.engine.execution_options(**{_WRITE_OPTION: True}), expire_on_commit=False
-        )
+        self._write = sessionmaker(self._write_engine, expire_on_commit=False)
 
     @property
     def backend(self) -> str:
@@ -84,6 +89,20 @@ class Database:
         """A session whose transaction commits on leaving the block (rolled back on error)."""
         with self._write() as session, session.begin():
             yield session
+
+    @contextmanager
+    def connection(self) -> Iterator[Connection]:
+        """A Core connection for reads on the hot path: an ORM session costs about twice as much
+        CPU per query and nothing on that path needs its identity map."""
+        with self.engine.connect() as conn:
+            yield conn
+
+    @contextmanager
+    def write_connection(self) -> Iterator[Connection]:
+        """A Core connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite), committed
+        on leaving the block, rolled back on error."""
+        with self._write_engine.begin() as conn:
+            yield conn
 
     def ping(self) -> None:
         with self.engine.connect() as conn:

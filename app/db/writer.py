@@ -17,8 +17,6 @@ import threading
 from concurrent.futures import Future
 from typing import Any
 
-from sqlalchemy import insert
-
 from app.db.models import Recommendation
 from app.db.session import Database
 
@@ -26,6 +24,7 @@ log = logging.getLogger(__name__)
 
 MAX_BATCH = 256
 _STOP = object()
+_INSERT = Recommendation.__table__.insert()
 
 
 class WriterStoppedError(RuntimeError):
@@ -97,5 +96,8 @@ class RecommendationWriter:
             done.set_result(None)
 
     def _insert(self, rows: list[dict[str, Any]]) -> None:
-        with self.database.writing() as session:
-            session.execute(insert(Recommendation), rows)
+        # A Core insert (executemany) on a connection, not the ORM's bulk insert through a
+        # session: a third less CPU per batch, and this thread holds the GIL that the event loop
+        # needs while it runs Python. The rows' keys are the column names.
+        with self.database.write_connection() as conn:
+            conn.execute(_INSERT, rows)

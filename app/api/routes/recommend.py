@@ -9,7 +9,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, status
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import AdvisorDep, DatabaseDep, RegistryDep, WriterDep
+from app.api.deps import RecommendServicesDep, RegistryDep
 from app.api.errors import responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
@@ -24,7 +24,7 @@ from app.schemas import (
     RecommendRequest,
 )
 from app.services.advisor import ScoredPlan, plan_moves, score_plan
-from app.services.registry import NoActiveModelError, UnknownModelError
+from app.services.registry import ModelRegistry, NoActiveModelError, UnknownModelError
 from tbmsim.actions import Move, Plan, PlanError
 from tbmsim.checkpoint import Checkpoint
 from tbmsim.config import SiteConfig
@@ -32,7 +32,7 @@ from tbmsim.config import SiteConfig
 router = APIRouter(tags=["recommend"])
 
 
-def resolve_model(registry: RegistryDep, model_id: str | None) -> Checkpoint:
+def resolve_model(registry: ModelRegistry, model_id: str | None) -> Checkpoint:
     try:
         return registry.get(model_id)
     except UnknownModelError as err:
@@ -84,8 +84,8 @@ def _scored_fields(scored: ScoredPlan) -> dict[str, object]:
 
 
 def _read_previous(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
-    with database.reading() as session:
-        return crud.previous_life_after(session, tbm_id, n_cutters)
+    with database.connection() as conn:
+        return crud.previous_life_after(conn, tbm_id, n_cutters)
 
 
 async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
@@ -103,14 +103,9 @@ async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np
     summary="The active (or named) model's plan for a cutterhead state, stored",
     responses=responses(404, 503),
 )
-async def recommend(
-    body: RecommendRequest,
-    registry: RegistryDep,
-    database: DatabaseDep,
-    advisor: AdvisorDep,
-    writer: WriterDep,
-) -> Recommendation:
-    checkpoint = resolve_model(registry, body.model)
+async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Recommendation:
+    advisor = services.advisor
+    checkpoint = resolve_model(services.registry, body.model)
     life = check_cutters(
         body.cutter_life, body.blocky_broken, checkpoint.n_cutters, f"model {checkpoint.model_id}"
     )
@@ -120,7 +115,7 @@ async def recommend(
     if body.tbm_id is not None and (
         advisor.rule_uses_history or "wear_last_stroke" in checkpoint.manifest.observation_features
     ):
-        previous = await _previous_state(database, body.tbm_id, checkpoint.n_cutters)
+        previous = await _previous_state(services.database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
     q_value = advice.q_value
     warnings = list(advice.warnings)
@@ -154,7 +149,7 @@ async def recommend(
         "request": body.model_dump(mode="json"),
     }
     try:
-        await writer.store_async(row)
+        await services.writer.store_async(row)
     except Exception as err:  # noqa: BLE001 - not stored means not answered
         raise HTTPException(
             status.HTTP_503_SERVICE_UNAVAILABLE,
