@@ -55,7 +55,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     # One thread per forward pass: the networks are small and requests run in parallel.
     torch.set_num_threads(settings.torch_threads)
-    database = Database(settings.database_url)
+    database = Database(settings.database_url, settings.sqlite_synchronous)
     try:
         database.migrate()
     except Exception:

@@ -1,10 +1,12 @@
 """Latency and throughput of ``POST /recommend`` through a real uvicorn, next to the bare policy.
 
     python bench/recommend_latency.py [--models-dir models] [--model ID] [--stand-in]
-        [--requests 2000] [--out bench/results/recommend_latency.json]
+        [--requests 2000] [--sqlite-synchronous FULL|NORMAL] [--database-dir DIR]
+        [--out bench/results/recommend_latency.json]
 
 Starts ``uvicorn app.main:app`` on loopback with one worker and a fresh SQLite database (WAL,
-synchronous=FULL: every recommendation is committed durably before the answer), then sends
+synchronous=FULL by default: every recommendation is committed durably before the answer;
+``--sqlite-synchronous NORMAL`` measures the weaker setting, no fsync per commit), then sends
 ``--requests`` recommendations from 1 and from 16 concurrent keep-alive connections. The client
 is a lean asyncio HTTP/1.1 loop in this process (it shares the 2 cores with the server; its own
 cost is in the numbers). In the same run it times the bare forward pass of the policy
@@ -265,6 +267,12 @@ def main() -> int:
         help="folder of the SQLite file (default: a temporary folder on the disk); e.g. /dev/shm "
         "to see what the disk's fsync costs",
     )
+    parser.add_argument(
+        "--sqlite-synchronous",
+        choices=("FULL", "NORMAL"),
+        default="FULL",
+        help="TBM_SQLITE_SYNCHRONOUS of the server (default FULL, the service's default)",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench/results/recommend_latency.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -293,6 +301,7 @@ def main() -> int:
         "TBM_DATABASE_URL": f"sqlite:///{database}",
         "TBM_ACTIVE_MODEL": checkpoint.model_id,
         "TBM_LOG_LEVEL": "WARNING",
+        "TBM_SQLITE_SYNCHRONOUS": args.sqlite_synchronous,
     }
     env.pop("TBM_API_KEY", None)
     server = subprocess.Popen(
@@ -360,7 +369,12 @@ def main() -> int:
             "untrained_stand_in": stand_in,
         },
         "database": {
-            "engine": "SQLite WAL, synchronous=FULL (durable on commit)",
+            "engine": f"SQLite WAL, synchronous={args.sqlite_synchronous}"
+            + (
+                " (durable on commit)"
+                if args.sqlite_synchronous == "FULL"
+                else " (no fsync per commit: survives a process crash, not a power cut)"
+            ),
             "file": str(database),
             "fsync_ms_p50": fsync_ms,
         },

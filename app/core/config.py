@@ -37,6 +37,12 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1 << 20, ge=1024, le=1 << 30, description="Larger request bodies are refused with 413."
     )
+    sqlite_synchronous: Literal["FULL", "NORMAL"] = Field(
+        "FULL",
+        description="SQLite's synchronous pragma (WAL mode). FULL: a committed row survives a "
+        "power cut. NORMAL: no fsync per commit; a committed row survives a crash of the "
+        "process but not a power cut or an OS crash. Ignored on PostgreSQL.",
+    )
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for inference.")
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
@@ -47,7 +53,7 @@ class Settings(BaseSettings):
             return [o.strip() for o in value.split(",") if o.strip()]
         return value
 
-    @field_validator("log_level", mode="before")
+    @field_validator("log_level", "sqlite_synchronous", mode="before")
     @classmethod
     def _upper_level(cls, value: object) -> object:
         return value.upper() if isinstance(value, str) else value

@@ -132,6 +132,30 @@ def test_sqlite_is_durable_on_commit(tmp_path):
         database.dispose()
 
 
+def test_sqlite_synchronous_setting_reaches_every_connection(make_client, tmp_path, monkeypatch):
+    from pydantic import ValidationError
+
+    from app.core.config import Settings
+
+    assert Settings().sqlite_synchronous == "FULL"  # durable on commit unless asked otherwise
+    monkeypatch.setenv("TBM_SQLITE_SYNCHRONOUS", "normal")
+    assert Settings().sqlite_synchronous == "NORMAL"
+    monkeypatch.setenv("TBM_SQLITE_SYNCHRONOUS", "OFF")
+    with pytest.raises(ValidationError, match="sqlite_synchronous"):
+        Settings()
+    monkeypatch.delenv("TBM_SQLITE_SYNCHRONOUS")
+    client = make_client(
+        database_url=f"sqlite:///{tmp_path}/normal.sqlite", sqlite_synchronous="NORMAL"
+    )
+    database = client.app.state.database
+    with database.connection() as conn:
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
+    with database.write_connection() as conn:
+        assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1
+    with pytest.raises(ValueError, match="sqlite_synchronous"):
+        Database(f"sqlite:///{tmp_path}/bad.sqlite", "OFF")
+
+
 def test_sqlite_folder_is_created(tmp_path):
     database = Database(f"sqlite:///{tmp_path}/deep/er/service.sqlite")
     try:
