@@ -14,6 +14,7 @@ import hmac
 import json
 import logging
 import re
+import shutil
 
 import httpx
 import pytest
@@ -77,8 +78,6 @@ def _write_requests(rec_id: str) -> dict[tuple[str, str], dict]:
 
 def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, monkeypatch):
     models = tmp_path / "models"
-    import shutil
-
     shutil.copytree(rel_models, models)
     url = f"sqlite:///{tmp_path / 'keyed.sqlite'}"
     client = make_app(api_key=API_KEY, models_dir=models, database_url=url)

@@ -248,6 +248,7 @@ def test_the_body_limit_is_a_setting(make_app, tmp_path):
     over = client.post("/recommend", content=exact + b" ",
                        headers={"content-type": "application/json"})
     assert over.status_code == 413
+    assert len(over.headers["x-request-id"]) == 32  # logged and answered like any request
     assert over.json()["detail"] == "request body is larger than 4096 bytes (TBM_MAX_BODY_BYTES)"
     chunked = client.post("/recommend", content=iter([exact, b" "]),
                           headers={"content-type": "application/json"})
