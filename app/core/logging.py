@@ -64,6 +64,10 @@ def configure_access_log(level: str) -> None:
         access_log.addHandler(handler)
     # Its own handler writes bare JSON; the "app" handler would prefix a text header.
     access_log.propagate = False
+    # This line replaces uvicorn's text access line, which would make two lines per request
+    # and carries the query string (operator names, say). uvicorn sets up its loggers before
+    # it imports the app, so this holds for `uvicorn app.main:app` with or without workers.
+    logging.getLogger("uvicorn.access").setLevel(logging.WARNING)
 
 
 def _request_id(scope: Scope) -> str:

@@ -86,7 +86,12 @@ def free_port() -> int:
 
 
 def start_server(
-    port: int, database_url: str, models_dir: Path, log_path: Path, **env: str
+    port: int,
+    database_url: str,
+    models_dir: Path,
+    log_path: Path,
+    uvicorn_args: tuple[str, ...] = ("--no-access-log",),
+    **env: str,
 ) -> subprocess.Popen:
     """``uvicorn app.main:app`` on 127.0.0.1 only; its stderr (the JSON lines) go to a file."""
     environment = {
@@ -103,7 +108,7 @@ def start_server(
     try:
         return subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
-             "--port", str(port), "--workers", "1", "--no-access-log"],
+             "--port", str(port), "--workers", "1", *uvicorn_args],
             cwd=ROOT,
             env=environment,
             stdout=log,

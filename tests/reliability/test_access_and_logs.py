@@ -208,7 +208,8 @@ def test_real_uvicorn_writes_one_line_per_request_and_no_key(rel_models, tmp_pat
     port = free_port()
     log_path = tmp_path / "server.log"
     url = f"sqlite:///{tmp_path / 'real.sqlite'}"
-    server = start_server(port, url, rel_models, log_path, TBM_API_KEY=API_KEY)
+    # As `make run` and the Dockerfile start it: with uvicorn's own access log switched on.
+    server = start_server(port, url, rel_models, log_path, uvicorn_args=(), TBM_API_KEY=API_KEY)
     sent = []
     try:
         wait_ready(port, server)
@@ -234,6 +235,8 @@ def test_real_uvicorn_writes_one_line_per_request_and_no_key(rel_models, tmp_pat
     access = [json.loads(line) for line in text.splitlines() if '"app.access"' in line]
     ours = [a for a in access if a["path"] != "/readyz"]
     assert [a["request_id"] for a in ours] == sent
+    # uvicorn's text line ('"POST /recommend HTTP/1.1" 200') would be a second one per request.
+    assert "HTTP/1.1" not in text
     # A refused feedback never reached the recommendation, so it names no model.
     assert [a["model_id"] for a in ours] == [
         ACTIVE_ID if a["path"] == "/recommend" or a["status"] == 201 else None for a in ours
