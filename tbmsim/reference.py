@@ -45,8 +45,10 @@ class LoopStroke:
                 wrong.append(i)
         moved = inward + wrong
         s = self.stroke
-        checked = self.geology.blocky_broken[s - 1] if c.bearing_check_mode == "paper" else (
-            self.geology.blocky_broken[s]
+        checked = (
+            self.geology.blocky_broken[s - 1]
+            if c.bearing_check_mode == "paper"
+            else (self.geology.blocky_broken[s])
         )
         failed = (c.bearing_check_mode == "code" or s > 0) and any(state[k] == 0 for k in checked)
         good = sum(1 for v in state if v > 0)

@@ -14,8 +14,10 @@ IN_CI = os.environ.get("CI", "").lower() == "true"
 def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
-    if IN_CI and report.skipped and (
-        item.get_closest_marker("postgres") or item.get_closest_marker("browser")
+    if (
+        IN_CI
+        and report.skipped
+        and (item.get_closest_marker("postgres") or item.get_closest_marker("browser"))
     ):
         report.outcome = "failed"
         reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
