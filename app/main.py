@@ -16,10 +16,8 @@ import torch
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
-from prometheus_client import CollectorRegistry
-from prometheus_fastapi_instrumentator import Instrumentator
 
-from app.api import errors
+from app.api import errors, metrics
 from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core import limits
 from app.core.config import Settings
@@ -105,10 +103,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     # The operator page's own CSS and ES modules; nothing is fetched from elsewhere.
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
-    # A registry per app: two apps in one process must not register the same metrics twice.
-    Instrumentator(registry=CollectorRegistry(), excluded_handlers=["/metrics"]).instrument(
-        app
-    ).expose(app, endpoint="/metrics", include_in_schema=False)
+    metrics.install(app)
     # Added last, so outermost: even a refused oversized body gets its log line and request id.
     limits.install(app, settings.max_body_bytes)
     app.add_middleware(RequestLog)

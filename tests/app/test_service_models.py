@@ -260,3 +260,18 @@ def test_two_apps_in_one_process_keep_their_own_database(make_client, tmp_path):
     )
     assert missing.status_code == 404
     assert torch.get_num_threads() == 1
+
+
+def test_metrics_handler_names_are_cached_within_a_bound(client, monkeypatch):
+    from app.api import metrics
+
+    monkeypatch.setattr(metrics, "MAX_CACHED_PATHS", 2)
+    for path in ("/healthz", "/healthz", "/static/css/app.css", "/nope-1", "/nope-2"):
+        client.get(path)
+    text = client.get("/metrics").text
+    assert 'http_requests_total{handler="/healthz",method="GET",status="2xx"} 2.0' in text
+    assert 'handler="/static",method="GET",status="2xx"' in text
+    layer = client.app.middleware_stack
+    while not isinstance(layer, metrics.CachedHandlerMetrics):
+        layer = layer.app
+    assert len(layer._handlers) == 2  # the paths past the bound were named, not kept
