@@ -6,6 +6,8 @@ written per request."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 
@@ -14,13 +16,21 @@ from reliability_support import ACTIVE_ID, ROOT
 
 def test_load_bench_short_run(rel_models, tmp_path):
     out = tmp_path / "load.json"
-    result = subprocess.run(
+    # Its own session: if it hangs, the uvicorn it started goes down with it.
+    bench = subprocess.Popen(
         [sys.executable, str(ROOT / "bench/load.py"), "--models-dir", str(rel_models),
          "--seconds", "0.5", "--warmup-seconds", "0.2", "--clients", "1,16",
          "--out", str(out)],
-        cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
     )
-    assert result.returncode == 0, result.stderr[-2000:]
+    try:
+        _, stderr = bench.communicate(timeout=120)
+    finally:
+        if bench.poll() is None:
+            os.killpg(bench.pid, signal.SIGKILL)
+            bench.wait(timeout=10)
+    assert bench.returncode == 0, stderr[-2000:]
     data = json.loads(out.read_text())
     assert data["model"]["id"] == ACTIVE_ID
     assert [level["clients"] for level in data["levels"]] == [1, 16]
