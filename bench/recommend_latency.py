@@ -11,7 +11,8 @@ synchronous=FULL by default: every recommendation is committed durably before th
 is a lean asyncio HTTP/1.1 loop in this process (it shares the 2 cores with the server; its own
 cost is in the numbers). In the same run it times the bare forward pass of the policy
 (``Checkpoint.predict`` under ``torch.inference_mode``), the whole advisor without HTTP or the
-database, and Stable-Baselines3's ``predict``. It checks that every request was stored.
+database, Stable-Baselines3's ``predict``, an fsync and a bare SQLite commit on the database's
+disk. It checks that every request was stored.
 
 ``--stand-in`` serves an untrained checkpoint with the ``cpu-td3`` preset's network (latency
 does not depend on the weights) when no trained model is in ``--models-dir``; the JSON says so.
@@ -169,6 +170,31 @@ def fsync_cost_ms(folder: Path, rounds: int = 50) -> float:
     finally:
         os.close(fd)
         path.unlink(missing_ok=True)
+    return float(np.median(samples) * 1000)
+
+
+def sqlite_commit_ms(folder: Path, synchronous: str, rounds: int = 200) -> float:
+    """Median time of a bare SQLite commit of one row about the size of a recommendation, in WAL
+    mode with ``synchronous``, in the database's folder: the floor of a stored answer. With FULL
+    SQLite syncs the WAL with fdatasync, which can cost much less than the fsync above (that one
+    also writes the file's metadata)."""
+    path = folder / f".commit-probe-{os.getpid()}.sqlite"
+    samples = []
+    conn = sqlite3.connect(path, isolation_level=None)
+    try:
+        conn.execute("PRAGMA journal_mode=WAL")
+        conn.execute(f"PRAGMA synchronous={synchronous}")
+        conn.execute("CREATE TABLE t (id INTEGER PRIMARY KEY, v TEXT)")
+        for _ in range(rounds):
+            start = time.perf_counter()
+            conn.execute("BEGIN IMMEDIATE")
+            conn.execute("INSERT INTO t (v) VALUES (?)", ("x" * 2000,))
+            conn.execute("COMMIT")
+            samples.append(time.perf_counter() - start)
+    finally:
+        conn.close()
+        for suffix in ("", "-wal", "-shm"):
+            Path(f"{path}{suffix}").unlink(missing_ok=True)
     return float(np.median(samples) * 1000)
 
 
@@ -344,6 +370,7 @@ def main() -> int:
     with sqlite3.connect(database) as conn:
         stored = conn.execute("SELECT COUNT(*) FROM recommendations").fetchone()[0]
     fsync_ms = fsync_cost_ms(database.parent)
+    commit_ms = {mode: sqlite_commit_ms(database.parent, mode) for mode in ("FULL", "NORMAL")}
     for suffix in ("", "-wal", "-shm"):
         Path(f"{database}{suffix}").unlink(missing_ok=True)
 
@@ -377,6 +404,7 @@ def main() -> int:
             ),
             "file": str(database),
             "fsync_ms_p50": fsync_ms,
+            "sqlite_commit_ms_p50": commit_ms,
         },
         "bare_policy": bare,
         "http": scenarios,
@@ -402,7 +430,10 @@ def main() -> int:
             f"{s['requests_per_s']:.0f} req/s, server CPU {s['server_cpu_ms_per_request']:.2f} "
             f"ms/request, statuses {s['statuses']}"
         )
-    print(f"fsync in {database.parent}: p50 {fsync_ms:.2f} ms")
+    print(
+        f"fsync in {database.parent}: p50 {fsync_ms:.2f} ms; bare SQLite commit p50 "
+        f"{commit_ms['FULL']:.2f} ms (FULL), {commit_ms['NORMAL']:.3f} ms (NORMAL)"
+    )
     print(f"GET /healthz floor: p50 {floor['p50_ms']:.2f} ms, {floor['requests_per_s']:.0f} req/s")
     print(
         f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us; advisor p50 "

@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 _WRITE_OPTION = "tbm_write"
+_SINGLE_READ_OPTION = "tbm_single_read"
 _MIGRATION_LOCK = 0x7B3C_C0DE  # any constant shared by every process of the service
 SQLITE_SYNCHRONOUS = ("FULL", "NORMAL")
 
@@ -59,8 +60,14 @@ def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
 
     @event.listens_for(engine, "begin")
     def _sqlite_begin(conn: Any) -> None:
-        immediate = conn.get_execution_options().get(_WRITE_OPTION, False)
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+        options = conn.get_execution_options()
+        if options.get(_WRITE_OPTION, False):
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        elif not options.get(_SINGLE_READ_OPTION, False):
+            conn.exec_driver_sql("BEGIN")
+        # A single statement outside BEGIN is its own read transaction in SQLite (one
+        # consistent snapshot), and the rollback at the end is then a no-op in the driver: two
+        # statements fewer, each of which lets another thread take the GIL.
 
     return engine
 
@@ -72,6 +79,7 @@ class Database:
         self.url = url
         self.engine = make_engine(url, sqlite_synchronous)
         self._write_engine = self.engine.execution_options(**{_WRITE_OPTION: True})
+        self._single_read_engine = self.engine.execution_options(**{_SINGLE_READ_OPTION: True})
         self._read = sessionmaker(self.engine, expire_on_commit=False)
         self._write = sessionmaker(self._write_engine, expire_on_commit=False)
 
@@ -91,10 +99,11 @@ class Database:
             yield session
 
     @contextmanager
-    def connection(self) -> Iterator[Connection]:
-        """A Core connection for reads on the hot path: an ORM session costs about twice as much
-        CPU per query and nothing on that path needs its identity map."""
-        with self.engine.connect() as conn:
+    def single_read(self) -> Iterator[Connection]:
+        """A Core connection for ONE read statement on the hot path (an ORM session costs about
+        twice the CPU per query there). On SQLite the statement runs without BEGIN, as its own
+        read transaction: a second statement would see a different snapshot."""
+        with self._single_read_engine.connect() as conn:
             yield conn
 
     @contextmanager

@@ -148,7 +148,7 @@ def test_sqlite_synchronous_setting_reaches_every_connection(make_client, tmp_pa
         database_url=f"sqlite:///{tmp_path}/normal.sqlite", sqlite_synchronous="NORMAL"
     )
     database = client.app.state.database
-    with database.connection() as conn:
+    with database.single_read() as conn:
         assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1  # NORMAL
     with database.write_connection() as conn:
         assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 1

@@ -84,7 +84,7 @@ def _scored_fields(scored: ScoredPlan) -> dict[str, object]:
 
 
 def _read_previous(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
-    with database.connection() as conn:
+    with database.single_read() as conn:
         return crud.previous_life_after(conn, tbm_id, n_cutters)
 
 
