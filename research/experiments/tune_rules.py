@@ -37,14 +37,16 @@ def _summary(result) -> dict:
     }
 
 
-def tune(config: SiteConfig, trials: int, episodes: int, seed: int) -> dict:
+def tune(
+    config: SiteConfig, trials: int, episodes: int, seed: int, min_horizon: float = 30.0
+) -> dict:
     wear = HorizonRule.for_site(config).wear
 
     def objective(trial: optuna.Trial) -> float:
         rule = UrgencyRule(
             wear=wear,
-            horizon=trial.suggest_float("horizon", 30.0, 120.0),
-            urgency=trial.suggest_float("urgency", 2.0, 60.0),
+            horizon=trial.suggest_float("horizon", min_horizon, 120.0),
+            urgency=trial.suggest_float("urgency", min_horizon / 15, 60.0),
             span_bonus=trial.suggest_float("span_bonus", 0.0, 60.0),
         )
         return evaluate(rule, config, episodes=episodes, seed=TRAIN_SEED_BASE).reward.mean
@@ -65,6 +67,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cutter-life", type=float, default=None)
     parser.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
+    parser.add_argument(
+        "--min-horizon", type=float, default=30.0,
+        help="lower end of the horizon search, in strokes (lower it for short cutter lives)",
+    )
     parser.add_argument("--out", type=Path, default=Path("research/results/rules.json"))
     args = parser.parse_args(argv)
     overrides = {}
@@ -74,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         overrides["bearing_check_mode"] = args.bearing_check_mode
     config = SiteConfig().with_overrides(**overrides) if overrides else SiteConfig()
     started = time.monotonic()
-    best = tune(config, args.trials, args.train_episodes, args.seed)
+    best = tune(config, args.trials, args.train_episodes, args.seed, args.min_horizon)
     tuned = UrgencyRule.for_site(config, **best["params"])
     rules = [ThresholdRule(), WearForecastRule(), tuned]
     results = [evaluate(r, config, episodes=args.test_episodes, seed=TEST_SEED_BASE) for r in rules]
