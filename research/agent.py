@@ -53,7 +53,10 @@ def td3_preset(net_arch: Sequence[int] = (256, 256), **overrides: Any) -> dict[s
     """
     preset = {
         "algorithm": "TD3",
-        "description": "behaviour clone of the urgency rule (research.agent), TD3 fine-tuning",
+        "description": (
+            "behaviour clone (BC + DAgger) of the urgency rule into a TD3 actor "
+            "(research.agent); no TD3 gradient steps, the critic is untrained"
+        ),
         "net_arch": list(net_arch),
         "critic_arch": list(net_arch),
         "activation": "relu",

@@ -76,18 +76,31 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--batch-size", type=int, default=512)
     p.add_argument("--learning-rate", type=float, default=1e-3)
     p.add_argument("--acting-weight", type=float, default=2.0)
-    p.add_argument("--acting-fraction", type=float, default=0.2,
-                   help="share of each minibatch drawn from strokes where the rule acts")
-    p.add_argument("--no-zero-detectors", action="store_true",
-                   help="start the first layer at SB3's random init only")
+    p.add_argument(
+        "--acting-fraction",
+        type=float,
+        default=0.2,
+        help="share of each minibatch drawn from strokes where the rule acts",
+    )
+    p.add_argument(
+        "--no-zero-detectors",
+        action="store_true",
+        help="start the first layer at SB3's random init only",
+    )
     p.add_argument("--val-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=0, help="held-out episodes at the end")
     p.add_argument("--rule-settings", type=Path, default=DEFAULT_RULE_SETTINGS)
     p.add_argument("--cutter-life", type=float, default=None)
     p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
     args = p.parse_args(argv)
-    for name in ("timesteps", "demo_episodes", "dagger_episodes", "val_episodes", "batch_size",
-                 "grad_steps"):
+    for name in (
+        "timesteps",
+        "demo_episodes",
+        "dagger_episodes",
+        "val_episodes",
+        "batch_size",
+        "grad_steps",
+    ):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be at least 1")
     if args.test_episodes < 0:
@@ -142,8 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     data, _ = collect(rule, config, seeds)
     steps += episodes * n_s
     optimizer, loss = fit(
-        actor_mu, data, 2 * args.grad_steps, rng, batch_size=args.batch_size,
-        learning_rate=args.learning_rate, acting_weight=args.acting_weight,
+        actor_mu,
+        data,
+        2 * args.grad_steps,
+        rng,
+        batch_size=args.batch_size,
+        learning_rate=args.learning_rate,
+        acting_weight=args.acting_weight,
         acting_fraction=args.acting_fraction,
     )
     best_value, best_state, best_steps = record("bc", loss), snapshot(actor_mu), steps
@@ -158,8 +176,13 @@ def main(argv: list[str] | None = None) -> int:
         for group in optimizer.param_groups:
             group["lr"] = args.learning_rate * max(0.1, 1.0 - steps / args.timesteps)
         optimizer, loss = fit(
-            actor_mu, data, args.grad_steps, rng, batch_size=args.batch_size,
-            acting_weight=args.acting_weight, acting_fraction=args.acting_fraction,
+            actor_mu,
+            data,
+            args.grad_steps,
+            rng,
+            batch_size=args.batch_size,
+            acting_weight=args.acting_weight,
+            acting_fraction=args.acting_fraction,
             optimizer=optimizer,
         )
         value = record("dagger", loss)
@@ -181,7 +204,10 @@ def main(argv: list[str] | None = None) -> int:
         "best_at_steps": best_steps,
         "validation_seeds": [val_seeds[0], len(val_seeds)],
         "command": [
-            "python", "-m", "research.train", *(argv if argv is not None else sys.argv[1:])
+            "python",
+            "-m",
+            "research.train",
+            *(argv if argv is not None else sys.argv[1:]),
         ],
     }
     summary["checkpoint"] = save_tbmsim_checkpoint(model, args.out / "checkpoint", config, summary)
@@ -205,6 +231,8 @@ def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dic
         net_arch=preset["net_arch"],
         critic_arch=preset["critic_arch"],
         activation=preset["activation"],
+        # Only the actor is learned (BC + DAgger); the critic keeps its random initialisation.
+        critic_trained=False,
         site_config=config.model_dump(),
         preset=preset,
         preset_name="research-bc-urgency",
@@ -223,8 +251,9 @@ def held_out_comparison(model, config: SiteConfig, rule: UrgencyRule, episodes: 
     agent = evaluate(ActorPolicy(model.actor.mu), config, episodes=episodes, seed=TEST_SEED_BASE)
     others = {
         "threshold": evaluate(ThresholdRule(), config, episodes=episodes, seed=TEST_SEED_BASE),
-        "wear_forecast": evaluate(WearForecastRule(), config, episodes=episodes,
-                                  seed=TEST_SEED_BASE),
+        "wear_forecast": evaluate(
+            WearForecastRule(), config, episodes=episodes, seed=TEST_SEED_BASE
+        ),
         "demonstrator": evaluate(rule, config, episodes=episodes, seed=TEST_SEED_BASE),
     }
     return {

@@ -44,7 +44,7 @@ def cmd_evaluate_rules(args: argparse.Namespace) -> int:
     config = _site(args)
     results = [
         evaluate(p, config, args.episodes, args.seed, geology_log=args.geology_log)
-        for p in rule_policies(args.settings)
+        for p in rule_policies(args.settings, config)
     ]
     if args.json:
         print(json.dumps([r.model_dump() for r in results], indent=1))
@@ -77,8 +77,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from tbmsim.env import CutterChangingEnv
     from tbmsim.plotting import plot_episode, plot_geology
 
-    env = CutterChangingEnv(config=_site(args), geology_log=args.geology_log)
-    policy = best_rule(args.settings)
+    config = _site(args)
+    env = CutterChangingEnv(config=config, geology_log=args.geology_log)
+    policy = best_rule(args.settings, config)
     record = run_episode(policy, env, args.seed)
     out = Path(args.out)
     geology_png = plot_geology(env.geology, out / f"geology_seed{args.seed}.png")

@@ -79,6 +79,11 @@ class Manifest(BaseModel):
         None, description="Critic (Q or value net) hidden sizes; None: the same as net_arch."
     )
     activation: Literal["tanh", "relu"]
+    critic_trained: bool = Field(
+        True,
+        description="False when only the actor was learned (e.g. behaviour cloning): the "
+        "critic's weights are then meaningless and q_value() answers None.",
+    )
     observation_features: list[str] = Field(default_factory=lambda: ["cutter_life"], min_length=1)
     observation_shape: list[int]
     action_shape: list[int]
@@ -324,7 +329,7 @@ class Checkpoint:
     def q_value(self, observation: np.ndarray, action: np.ndarray | None = None) -> float | None:
         """Q(s, a) of the first critic (TD3, DDPG, SAC) or V(s) of the value net (PPO, A2C)."""
         nets = self._networks
-        if nets.critic is None:
+        if nets.critic is None or not self.manifest.critic_trained:
             return None
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():

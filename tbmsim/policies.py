@@ -7,6 +7,7 @@ in ``tbmsim/rule_settings.yaml`` (written by ``python -m tbmsim tune-rules``).
 
 from __future__ import annotations
 
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
@@ -16,6 +17,9 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
 from tbmsim.actions import Move, Plan, apply_plan
+from tbmsim.config import SiteConfig
+from tbmsim.evaluation import TRAIN_SEED_BASE
+from tbmsim.geology import generate_geology
 
 __all__ = [
     "Policy",
@@ -24,6 +28,8 @@ __all__ = [
     "ThresholdRule",
     "ThresholdMoveRule",
     "WearForecastRule",
+    "UrgencyRule",
+    "mean_wear_per_stroke",
     "RULE_SETTINGS_PATH",
     "load_rule_settings",
     "rule_policies",
@@ -188,19 +194,107 @@ class WearForecastRule(_Rule):
         return plan
 
 
+def mean_wear_per_stroke(config: SiteConfig, episodes: int = 50) -> np.ndarray:
+    """Mean life each cutter loses per stroke over geologies of training seeds 0..episodes-1
+    (no held-out seed is looked at)."""
+    rotations = [
+        config.stroke_length
+        / (generate_geology(config, np.random.default_rng(s)).penetration / 1e3)
+        for s in range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + episodes)
+    ]
+    return float(np.concatenate(rotations).mean()) * config.rolling_distances / config.cutter_life
+
+
+class UrgencyRule(_Rule):
+    """Enter when a cutter is at zero; renew the broken cutters, and also every cutter that mean
+    wear would wear out within ``horizon`` strokes, but only when the soonest of those would fail
+    within ``urgency + span_bonus * (1 - extra_span / n)`` strokes, ``extra_span`` being how much
+    taking them along widens the entry (the distance penalty makes a far bundle cost up to
+    gamma). Found in ``research/`` (docs/agent.md): blocky rock forces most entries, and this
+    bundles wear replacements into them only when that pays.
+
+    ``wear`` is the site's mean wear per stroke per cutter (:func:`mean_wear_per_stroke`); left
+    out, it is computed for the default site.
+    """
+
+    kind: ClassVar[str] = "urgency"
+    horizon: float = Field(
+        51.0, gt=0, description="Renew cutters failing within this many strokes."
+    )
+    urgency: float = Field(6.4, gt=0, description="Bundle worn cutters failing within this.")
+    span_bonus: float = Field(
+        26.0, ge=0, description="Extra strokes of urgency when the bundle adds no span."
+    )
+    wear: tuple[float, ...] | None = Field(
+        None, description="Mean wear per stroke of each cutter (None: the default site's)."
+    )
+
+    def model_post_init(self, context: Any) -> None:
+        if self.wear is None:
+            object.__setattr__(self, "wear", _default_site_wear())
+
+    @property
+    def name(self) -> str:
+        return (
+            f"{self.kind}(horizon={self.horizon:g}, urgency={self.urgency:g}, "
+            f"span_bonus={self.span_bonus:g})"
+        )
+
+    @classmethod
+    def for_site(cls, config: SiteConfig, **params: Any) -> UrgencyRule:
+        return cls(wear=tuple(mean_wear_per_stroke(config).tolist()), **params)
+
+    def __call__(self, observation: np.ndarray) -> Plan:
+        life = np.asarray(observation, dtype=np.float64)
+        if life.min() > 0:
+            return Plan()
+        wear = np.asarray(self.wear)
+        if wear.shape != life.shape:
+            raise ValueError(
+                f"observation: {life.shape[0]} cutters, the rule's wear is for {wear.shape[0]}"
+            )
+        broken = life <= 0
+        worn = ~broken & (life < np.minimum(wear * self.horizon, 1.0))
+        if worn.any():
+            soonest = float((life[worn] / wear[worn]).min())
+            both = np.flatnonzero(broken | worn)
+            alone = np.flatnonzero(broken)
+            extra_span = (both.max() - both.min()) - (alone.max() - alone.min())
+            if soonest >= self.urgency + self.span_bonus * (1 - extra_span / len(life)):
+                worn[:] = False
+        return Plan(tuple(np.flatnonzero(broken | worn).tolist()))
+
+
+@lru_cache(maxsize=1)
+def _default_site_wear() -> tuple[float, ...]:
+    return tuple(mean_wear_per_stroke(SiteConfig()).tolist())
+
+
 RULE_KINDS: dict[str, type[_Rule]] = {
     cls.kind: cls
-    for cls in (NeverAct, ReplaceBroken, ThresholdRule, ThresholdMoveRule, WearForecastRule)
+    for cls in (
+        NeverAct,
+        ReplaceBroken,
+        ThresholdRule,
+        ThresholdMoveRule,
+        WearForecastRule,
+        UrgencyRule,
+    )
 }
 
-RuleKind = Literal["never_act", "replace_broken", "threshold", "threshold_move", "wear_forecast"]
+RuleKind = Literal[
+    "never_act", "replace_broken", "threshold", "threshold_move", "wear_forecast", "urgency"
+]
 
 
-def make_rule(kind: str, **params: Any) -> _Rule:
+def make_rule(kind: str, config: SiteConfig | None = None, **params: Any) -> _Rule:
+    """A rule by kind; ``config`` is the site for rules that read site facts (mean wear)."""
     try:
         cls = RULE_KINDS[kind]
     except KeyError:
         raise ValueError(f"unknown rule {kind!r}; known: {', '.join(RULE_KINDS)}") from None
+    if config is not None and config != SiteConfig() and hasattr(cls, "for_site"):
+        return cls.for_site(config, **params)
     return cls(**params)
 
 
@@ -213,18 +307,19 @@ def load_rule_settings(path: str | Path | None = None) -> dict[str, dict[str, An
     return {kind: dict(entry.get("params", {})) for kind, entry in raw.get("rules", {}).items()}
 
 
-def rule_policies(path: str | Path | None = None) -> list[_Rule]:
+def rule_policies(path: str | Path | None = None, config: SiteConfig | None = None) -> list[_Rule]:
     """Every rule kind, with its tuned settings where there are any."""
     settings = load_rule_settings(path)
-    return [make_rule(kind, **settings.get(kind, {})) for kind in RULE_KINDS]
+    return [make_rule(kind, config, **settings.get(kind, {})) for kind in RULE_KINDS]
 
 
-def best_rule(path: str | Path | None = None) -> _Rule:
+def best_rule(path: str | Path | None = None, config: SiteConfig | None = None) -> _Rule:
     """The rule that scored best on the training seeds when tuned (the threshold rule with
-    x=0, y=0.5 when the settings file names none)."""
+    x=0, y=0.5 when the settings file names none). The settings are tuned for the default
+    site; ``config`` adapts the site facts a rule reads (mean wear), not its parameters."""
     path = Path(path) if path is not None else RULE_SETTINGS_PATH
     raw = yaml.safe_load(path.read_text(encoding="utf-8")) if path.exists() else None
     if raw and raw.get("best") in RULE_KINDS:
         kind = raw["best"]
-        return make_rule(kind, **raw["rules"][kind].get("params", {}))
+        return make_rule(kind, config, **raw["rules"][kind].get("params", {}))
     return ThresholdRule(x=0.0, k=0, y=0.5)

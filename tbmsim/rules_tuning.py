@@ -27,6 +27,12 @@ RULE_GRIDS: dict[str, dict[str, list[Any]]] = {
     "threshold": {"x": [None, 0.0, 0.02, 0.05], "k": [0, 39, 40], "y": _Y},
     "threshold_move": {"x": [0.0], "k": [0], "y": _Y, "move_min": [0.2, 0.3, 0.4, 0.5]},
     "wear_forecast": {"x": [0.0], "horizon": [20, 30, 40, 60, 80, 120], "y": [0.0, 0.3, 0.5]},
+    # Around the optimum an Optuna search found in research/ (docs/agent.md).
+    "urgency": {
+        "horizon": [40.0, 45.0, 50.0, 55.0, 60.0],
+        "urgency": [4.0, 6.0, 8.0, 10.0],
+        "span_bonus": [0.0, 15.0, 25.0, 35.0],
+    },
 }
 
 
@@ -52,7 +58,7 @@ def tune_rules(
     best: dict[str, dict[str, Any]] = {}
     for kind in kinds or list(RULE_KINDS):
         for params in _grid(kind):
-            result = evaluate(make_rule(kind, **params), config, episodes, seed)
+            result = evaluate(make_rule(kind, config, **params), config, episodes, seed)
             if kind not in best or result.reward.mean > best[kind]["train_mean_reward"]:
                 best[kind] = {
                     "params": params,

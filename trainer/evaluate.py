@@ -78,13 +78,16 @@ def evaluate_checkpoint(
     """The agent and every rule on seeds ``seed .. seed+episodes-1`` plus the paired test."""
     site = checkpoint.site_config
     agent = evaluate_policy(CheckpointPolicy(checkpoint), site, episodes=episodes, seed=seed)
-    rules = [evaluate_policy(rule, site, episodes=episodes, seed=seed) for rule in rule_policies()]
-    best = best_rule()
+    rules = [
+        evaluate_policy(rule, site, episodes=episodes, seed=seed)
+        for rule in rule_policies(config=site)
+    ]
+    best = best_rule(config=site)
     best_result = next((r for r in rules if r.policy == best.name), None)
     if best_result is None:
         best_result = evaluate_policy(best, site, episodes=episodes, seed=seed)
     paired = paired_difference(agent, best_result)
-    differences = (np.asarray(agent.episode_reward) - np.asarray(best_result.episode_reward))
+    differences = np.asarray(agent.episode_reward) - np.asarray(best_result.episode_reward)
     return {
         "seed": seed,
         "episodes": episodes,
@@ -120,14 +123,18 @@ def comparison_table(comparison: dict[str, Any]) -> str:
     rows = [comparison["model"], *comparison["rules"]]
     lines = []
     name_width = max(len(header[0]), *(len(r["policy"]) for r in rows))
-    lines.append(
-        f"{header[0]:<{name_width}}  " + "  ".join(f"{h:>12}" for h in header[1:])
-    )
+    lines.append(f"{header[0]:<{name_width}}  " + "  ".join(f"{h:>12}" for h in header[1:]))
     lines.append("-" * len(lines[0]))
     for row in rows:
-        values = (row["mean_reward"], row["std_reward"], row["min_reward"],
-                  row["replaced_per_stroke"], row["moved_per_stroke"],
-                  row["broken_per_stroke"], row["entries"])
+        values = (
+            row["mean_reward"],
+            row["std_reward"],
+            row["min_reward"],
+            row["replaced_per_stroke"],
+            row["moved_per_stroke"],
+            row["broken_per_stroke"],
+            row["entries"],
+        )
         formats = (".1f", ".1f", ".1f", ".3f", ".3f", ".3f", ".1f")
         lines.append(
             f"{row['policy']:<{name_width}}  "
@@ -169,7 +176,7 @@ def plot_episode(checkpoint: Checkpoint, folder: str | Path, seed: int = TEST_SE
         folder / f"{checkpoint.model_id}-seed-{seed}.png",
         title=f"{checkpoint.model_id}, seed {seed}: reward {record.total_reward:.1f}",
     )
-    rule = best_rule()
+    rule = best_rule(config=checkpoint.site_config)
     rule_record = run_episode(rule, env, seed)
     draw_episode(
         rule_record,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -95,6 +96,8 @@ class Advisor:
 
     def __init__(self) -> None:
         self._rule = best_rule()
+        # Rules that read site facts (the urgency rule's mean wear) are built once per site.
+        self._rules_by_site: dict[str, Any] = {SiteConfig().model_dump_json(): self._rule}
 
     @property
     def rule_name(self) -> str:
@@ -104,10 +107,24 @@ class Advisor:
     def rule_uses_history(self) -> bool:
         return self._rule.uses_history
 
-    def rule_plan(self, life: np.ndarray, previous_after: np.ndarray | None = None) -> Plan:
+    def rule_for(self, config: SiteConfig | None) -> Any:
+        if config is None:
+            return self._rule
+        key = config.model_dump_json()
+        rule = self._rules_by_site.get(key)
+        if rule is None:
+            rule = self._rules_by_site[key] = best_rule(config=config)
+        return rule
+
+    def rule_plan(
+        self,
+        life: np.ndarray,
+        previous_after: np.ndarray | None = None,
+        config: SiteConfig | None = None,
+    ) -> Plan:
         # A private copy per call: some rules keep the last stroke's state, and requests run
         # concurrently.
-        rule = self._rule.model_copy()
+        rule = self.rule_for(config).model_copy()
         rule.reset()
         if previous_after is not None:
             rule.remember(previous_after)
@@ -152,7 +169,9 @@ class Advisor:
         scored = score_plan(life, plan, blocky_broken, config)
         warnings.extend(scored.warnings)
         do_nothing = score_plan(life, Plan(), blocky_broken, config)
-        baseline = score_plan(life, self.rule_plan(life, previous_after), blocky_broken, config)
+        baseline = score_plan(
+            life, self.rule_plan(life, previous_after, config), blocky_broken, config
+        )
         source = "model"
         if scored.warnings and not baseline.warnings:
             source = "baseline"
@@ -172,4 +191,3 @@ class Advisor:
             warnings=warnings,
             recommended_source=source,
         )
-

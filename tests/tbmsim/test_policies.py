@@ -108,7 +108,7 @@ def test_rule_settings_file_is_loadable_and_best_rule_is_a_rule(tmp_path):
     settings = load_rule_settings()
     for kind, params in settings.items():
         make_rule(kind, **params)
-    assert len(rule_policies()) == 5
+    assert len(rule_policies()) == 6
     custom = tmp_path / "rules.yaml"
     custom.write_text(
         yaml.safe_dump({"best": "threshold", "rules": {"threshold": {"params": {"y": 0.6}}}})
@@ -131,3 +131,33 @@ def test_remember_hands_the_forecast_rule_the_machines_last_state():
     rule.reset()  # without history it has no wear rate: only the broken cutter
     assert rule(worn).replace == (5,)
     ThresholdRule().remember(previous)  # a rule without memory accepts and ignores it
+
+
+def test_urgency_rule_bundles_worn_cutters_only_when_they_are_urgent():
+    from tbmsim.policies import UrgencyRule, mean_wear_per_stroke
+
+    wear = mean_wear_per_stroke(SiteConfig(), episodes=5)
+    assert wear[-1] > wear[0] > 0  # outer cutters wear faster
+    rule = UrgencyRule(horizon=50, urgency=6, span_bonus=0, wear=tuple(wear.tolist()))
+    life = np.ones(41)
+    assert rule(life).is_empty  # nothing broken: no entry
+    life[3] = 0.0
+    life[40] = wear[40] * 20  # fails in 20 strokes: inside the horizon, not urgent
+    assert rule(life) == Plan(replace=(3,))
+    life[40] = wear[40] * 3  # fails in 3 strokes: urgent, taken along
+    assert rule(life) == Plan(replace=(3, 40))
+    # with a span bonus a bundle that adds no span is taken along even when not urgent
+    life[40], life[39] = 0.0, wear[39] * 20
+    generous = UrgencyRule(horizon=50, urgency=6, span_bonus=30, wear=tuple(wear.tolist()))
+    assert generous(life) == Plan(replace=(3, 39, 40))
+
+
+def test_site_rules_use_the_sites_cutters():
+    from tbmsim.policies import UrgencyRule
+
+    small = SiteConfig(cutterhead_diameter=4.0, strokes_per_episode=50)
+    rule = make_rule("urgency", small, horizon=40)
+    assert isinstance(rule, UrgencyRule) and len(rule.wear) == small.n_cutters == 21
+    assert len(best_rule(config=small)(np.ones(21)).replace) == 0
+    with pytest.raises(ValueError, match="cutters"):
+        UrgencyRule()(np.zeros(21))  # the default site's wear does not fit 21 cutters

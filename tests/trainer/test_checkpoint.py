@@ -291,3 +291,21 @@ def test_scan_models_collects_errors_per_folder(trained, tmp_path):
     assert "already used" in errors["good"]
     assert "invalid manifest" in errors["broken"]
     assert scan_models(tmp_path / "absent") == ({}, {})
+
+
+def test_untrained_critic_gives_no_q_value(trained, tmp_path):
+    import json
+    import shutil
+
+    root, models = trained
+    _, checkpoint = models["TD3"]
+    copy = tmp_path / "actor-only"
+    shutil.copytree(checkpoint.path, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["critic_trained"] = False
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    actor_only = load_checkpoint(copy)
+    obs = _observations(5)[3]
+    assert checkpoint.q_value(obs, checkpoint.predict(obs)) is not None
+    assert actor_only.q_value(obs, actor_only.predict(obs)) is None
+    np.testing.assert_array_equal(actor_only.predict(obs), checkpoint.predict(obs))
