@@ -1,11 +1,11 @@
 # Written by the command below; rerun it to regenerate. Do not edit by hand.
 command: python -m tbmsim tune-rules --quiet
-created_at: '2026-12-12T11:38:50+00:00'
+created_at: '2026-12-12T13:09:39+00:00'
 training_seeds:
   first: 0
   episodes: 30
 site_config_is_default: true
-best: wear_forecast
+best: urgency
 rules:
   never_act:
     params: {}
@@ -32,3 +32,9 @@ rules:
       horizon: 60
       y: 0.0
     train_mean_reward: 986.6475
+  urgency:
+    params:
+      horizon: 50.0
+      urgency: 4.0
+      span_bonus: 25.0
+    train_mean_reward: 987.565

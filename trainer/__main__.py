@@ -81,6 +81,16 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--model-id", help="run folder name (default PRESET-UTCSTAMP)")
     train.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
 
+    results = sub.add_parser(
+        "results", help="the README's Table-3 comparison of several models and every rule"
+    )
+    results.add_argument("models", nargs="+", help="checkpoint folders or model ids")
+    results.add_argument("--episodes", type=_positive_int, default=100,
+                         help="held-out episodes (default 100)")
+    results.add_argument("--seed", type=_non_negative_int, default=None,
+                         help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
+    results.add_argument("--out", type=Path, default=None, help="also write the table here")
+
     evaluate = sub.add_parser("evaluate", help="a checkpoint vs the rule-based policies (Table 3)")
     evaluate.add_argument("model", help="checkpoint folder, or a model id under models/")
     evaluate.add_argument("--episodes", type=_positive_int, default=100,
@@ -236,6 +246,21 @@ def _run_evaluate(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def _run_results(args: argparse.Namespace, argv: list[str]) -> int:
+    from tbmsim.evaluation import TEST_SEED_BASE
+    from trainer.results import results_markdown
+
+    checkpoints = [resolve_model(m) for m in args.models]
+    seed = TEST_SEED_BASE if args.seed is None else args.seed
+    table = results_markdown(checkpoints, episodes=args.episodes, seed=seed)
+    print(table)
+    if args.out is not None:
+        args.out.write_text(
+            f"<!-- written by: python -m trainer {' '.join(argv)} -->\n{table}\n", encoding="utf-8"
+        )
+    return 0
+
+
 def _run_optimize(args: argparse.Namespace, argv: list[str]) -> int:
     from trainer.optimize import OptimizeRequest, report, run_study
 
@@ -302,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     from trainer.training import TrainerError
 
     handlers = {"train": _run_train, "evaluate": _run_evaluate, "optimize": _run_optimize,
-                "retrain": _run_retrain, "report": run_report}
+                "retrain": _run_retrain, "report": run_report, "results": _run_results}
     try:
         return handlers[args.command](args, argv)
     except (CheckpointError, ConfigError, PresetError, TrainerError) as err:

@@ -205,3 +205,17 @@ def test_entry_point_help_and_error_line():
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1
     assert lines[0].startswith("python -m trainer train: error: preset: unknown preset 'nope'")
+
+
+def test_results_writes_the_table_3_comparison(td3_model, capsys, tmp_path):
+    from tbmsim.policies import best_rule
+
+    out = tmp_path / "results.md"
+    assert main(["results", str(td3_model), "--episodes", "2", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert table.startswith("| policy | mean reward |")
+    assert "cli-td3 (TD3)" in table and f"{best_rule().name} (best rule)" in table
+    assert "paper's TD3 (Table 3, its own code) | 945 |" in table
+    written = out.read_text()
+    assert written.startswith("<!-- written by: python -m trainer results ")
+    assert table.strip() in written
