@@ -8,7 +8,7 @@ TEST_STAMP := $(VENV)/.installed-test
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: run test lint install install-test bench rules clean
+.PHONY: run test lint install install-test bench rules results clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,10 @@ bench: $(STAMP)
 
 rules: $(STAMP)
 	$(PY) -m tbmsim evaluate-rules --episodes 100
+
+# The README's Table-3 comparison (several minutes on 2 cores).
+results: $(STAMP)
+	$(PY) -m trainer results bc-urgency-0 td3-cpu-default --episodes 100 --out docs/results.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
