@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from tbmsim.cli_types import non_negative_int, positive_int
 from tbmsim.config import ConfigError, SiteConfig, load_config
 from tbmsim.evaluation import TEST_SEED_BASE, TRAIN_SEED_BASE, evaluate, run_episode
 from tbmsim.geology import GeologyLogError
@@ -101,8 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def common(p: argparse.ArgumentParser, episodes: int, seed: int) -> None:
         p.add_argument("--site", help="site config YAML (default: SPEC.md defaults)")
-        p.add_argument("--episodes", type=_positive_int, default=episodes)
-        p.add_argument("--seed", type=_non_negative_int, default=seed, help="first episode seed")
+        p.add_argument("--episodes", type=positive_int, default=episodes)
+        p.add_argument("--seed", type=non_negative_int, default=seed, help="first episode seed")
         p.add_argument("--settings", default=None, help=f"rule settings ({RULE_SETTINGS_PATH})")
 
     ev = sub.add_parser("evaluate-rules", help="evaluate every rule policy on held-out seeds")
@@ -121,24 +122,10 @@ def build_parser() -> argparse.ArgumentParser:
     common(pl, 1, TEST_SEED_BASE)
     pl.add_argument("--geology-log", help="CSV geology log to replay instead of random walks")
     pl.add_argument("--out", default="docs", help="folder for the PNGs")
-    pl.add_argument("--first", type=_non_negative_int, default=0, help="first stroke to plot")
-    pl.add_argument("--last", type=_positive_int, default=None, help="stroke to stop before")
+    pl.add_argument("--first", type=non_negative_int, default=0, help="first stroke to plot")
+    pl.add_argument("--last", type=positive_int, default=None, help="stroke to stop before")
     pl.set_defaults(func=cmd_plot)
     return parser
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from tbmsim.cli_types import non_negative_int, positive_float, positive_int
+
 __all__ = ["main"]
 
 DEFAULT_MODELS_DIR = Path("models")
@@ -18,36 +20,6 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 0")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be greater than 0")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,16 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--set", dest="overrides", action="append", default=[],
                        metavar="KEY=VALUE", help="override a preset field (repeatable)")
     train.add_argument("--site", help="site config YAML (default: SPEC.md defaults)")
-    train.add_argument("--seeds", type=_positive_int, default=1,
+    train.add_argument("--seeds", type=positive_int, default=1,
                        help="train N agents and keep the best by validation (default 1)")
-    train.add_argument("--seed", type=_non_negative_int, default=None,
+    train.add_argument("--seed", type=non_negative_int, default=None,
                        help="first training seed (default tbmsim.evaluation.TRAIN_SEED_BASE)")
-    train.add_argument("--timesteps", type=_positive_int, help="env steps per agent")
-    train.add_argument("--eval-every", type=_positive_int, help="validate every N env steps")
-    train.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
-    train.add_argument("--max-minutes", type=_positive_float,
+    train.add_argument("--timesteps", type=positive_int, help="env steps per agent")
+    train.add_argument("--eval-every", type=positive_int, help="validate every N env steps")
+    train.add_argument("--eval-episodes", type=positive_int, help="validation episodes")
+    train.add_argument("--max-minutes", type=positive_float,
                        help="stop each agent after this wall time (best checkpoint kept)")
-    train.add_argument("--test-episodes", type=_non_negative_int, default=20,
+    train.add_argument("--test-episodes", type=non_negative_int, default=20,
                        help="held-out episodes compared with the rules at the end (0: skip)")
     train.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
                        help="parent folder of the run folder (default models/)")
@@ -85,17 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
         "results", help="the README's Table-3 comparison of several models and every rule"
     )
     results.add_argument("models", nargs="+", help="checkpoint folders or model ids")
-    results.add_argument("--episodes", type=_positive_int, default=100,
+    results.add_argument("--episodes", type=positive_int, default=100,
                          help="held-out episodes (default 100)")
-    results.add_argument("--seed", type=_non_negative_int, default=None,
+    results.add_argument("--seed", type=non_negative_int, default=None,
                          help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
     results.add_argument("--out", type=Path, default=None, help="also write the table here")
 
     evaluate = sub.add_parser("evaluate", help="a checkpoint vs the rule-based policies (Table 3)")
     evaluate.add_argument("model", help="checkpoint folder, or a model id under models/")
-    evaluate.add_argument("--episodes", type=_positive_int, default=100,
+    evaluate.add_argument("--episodes", type=positive_int, default=100,
                           help="held-out episodes (default 100)")
-    evaluate.add_argument("--seed", type=_non_negative_int, default=None,
+    evaluate.add_argument("--seed", type=non_negative_int, default=None,
                           help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
     evaluate.add_argument("--plot", type=Path, metavar="DIR",
@@ -111,32 +83,32 @@ def build_parser() -> argparse.ArgumentParser:
     optimize.add_argument("--storage", default="sqlite:///optuna.db",
                           help="Optuna storage URL (default sqlite:///optuna.db)")
     optimize.add_argument("--study", default=None, help="study name (default optimize-PRESET)")
-    optimize.add_argument("--trials", type=_positive_int, default=20, help="trials to run")
-    optimize.add_argument("--jobs", type=_positive_int, default=1, help="parallel trials")
-    optimize.add_argument("--timesteps", type=_positive_int, help="env steps per trial")
-    optimize.add_argument("--eval-every", type=_positive_int, help="validate (and prune) every N")
-    optimize.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
+    optimize.add_argument("--trials", type=positive_int, default=20, help="trials to run")
+    optimize.add_argument("--jobs", type=positive_int, default=1, help="parallel trials")
+    optimize.add_argument("--timesteps", type=positive_int, help="env steps per trial")
+    optimize.add_argument("--eval-every", type=positive_int, help="validate (and prune) every N")
+    optimize.add_argument("--eval-episodes", type=positive_int, help="validation episodes")
     optimize.add_argument("--output", type=Path,
                           help="preset YAML for the best parameters "
                           "(default trainer/presets/STUDY.yaml)")
     optimize.add_argument("--report", action="store_true",
                           help="print the study's best trials and exit")
-    optimize.add_argument("--top", type=_positive_int, default=10, help="trials in --report")
+    optimize.add_argument("--top", type=positive_int, default=10, help="trials in --report")
     optimize.add_argument("--quiet", action="store_true", help="no per-trial lines")
 
     retrain = sub.add_parser("retrain", help="continue an off-policy agent with operator feedback")
     retrain.add_argument("model", help="checkpoint folder, or a model id under models/")
     retrain.add_argument("--feedback", required=True, metavar="DB_URL",
                          help="the service's database URL (SQLAlchemy)")
-    retrain.add_argument("--timesteps", type=_positive_int, default=10_000,
+    retrain.add_argument("--timesteps", type=positive_int, default=10_000,
                          help="simulation steps after the feedback is loaded (default 10000)")
-    retrain.add_argument("--eval-every", type=_positive_int, help="validate every N env steps")
-    retrain.add_argument("--eval-episodes", type=_positive_int, help="validation episodes")
-    retrain.add_argument("--seed", type=_non_negative_int, default=0,
+    retrain.add_argument("--eval-every", type=positive_int, help="validate every N env steps")
+    retrain.add_argument("--eval-episodes", type=positive_int, help="validation episodes")
+    retrain.add_argument("--seed", type=non_negative_int, default=0,
                          help="seed of the training and of the feedback next-stroke geology")
     retrain.add_argument("--only-model", action="store_true",
                          help="use only feedback on this model's own recommendations")
-    retrain.add_argument("--test-episodes", type=_non_negative_int, default=20,
+    retrain.add_argument("--test-episodes", type=non_negative_int, default=20,
                          help="held-out episodes compared with the rules at the end (0: skip)")
     retrain.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
                          help="parent folder of the new run folder (default models/)")

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from tbmsim.cli_types import non_negative_int, positive_float, positive_int
+
 __all__ = ["FIGURES_HELP", "add_report_parser", "run_report"]
 
 FIGURES_HELP = """\
@@ -29,36 +31,6 @@ RUN_OR_STUDY: a run folder (manifest.json), a folder of run folders (such as mod
 Optuna storage URL (sqlite:///optuna.db: all its studies, or those named with --study) or a
 .db file.
 """
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be at least 0")
-    return value
-
-
-def _perplexity(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be greater than 0")
-    return value
 
 
 def _strokes(text: str) -> tuple[int, int]:
@@ -91,9 +63,9 @@ def add_report_parser(sub) -> argparse.ArgumentParser:
                         "validation reward among those given)")
     report.add_argument("--no-model", action="store_true",
                         help="skip Fig. 10-12 (they run the model over episodes)")
-    report.add_argument("--episodes", type=_positive_int, default=3,
+    report.add_argument("--episodes", type=positive_int, default=3,
                         help="held-out episodes for the action map (default 3)")
-    report.add_argument("--seed", type=_non_negative_int, default=None,
+    report.add_argument("--seed", type=non_negative_int, default=None,
                         help="first episode seed (default tbmsim.evaluation.TEST_SEED_BASE)")
     report.add_argument("--strokes", type=_strokes, default=None, metavar="A:B",
                         help="stroke range of Fig. 10 and 11, A included, B not "
@@ -102,9 +74,9 @@ def add_report_parser(sub) -> argparse.ArgumentParser:
                         help="2-D embedding of the action map (umap needs umap-learn)")
     report.add_argument("--features", choices=("raw", "targets"), default="raw",
                         help="embed the raw action vectors or the decoded per-cutter targets")
-    report.add_argument("--perplexity", type=_perplexity, default=None,
+    report.add_argument("--perplexity", type=positive_float, default=None,
                         help="t-SNE perplexity (default min(30, (points - 1) / 3))")
-    report.add_argument("--max-points", type=_positive_int, default=2000,
+    report.add_argument("--max-points", type=positive_int, default=2000,
                         help="most strokes embedded (seeded subsample; default 2000)")
     return report
 
