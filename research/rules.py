@@ -19,27 +19,11 @@ from pydantic import Field
 
 from tbmsim.actions import Plan
 from tbmsim.config import SiteConfig
-from tbmsim.geology import generate_geology
-from tbmsim.policies import _Rule
+from tbmsim.policies import UrgencyRule, _Rule, mean_wear_per_stroke
 
-__all__ = ["mean_wear_per_stroke", "HorizonRule", "UrgencyRule"]
-
-_WEAR_SAMPLE_EPISODES = 50
-
-
-def mean_wear_per_stroke(config: SiteConfig, episodes: int = _WEAR_SAMPLE_EPISODES) -> np.ndarray:
-    """Mean life each cutter loses per stroke, over geologies drawn from fixed training seeds.
-
-    Seeds 0..episodes-1 are training seeds (tbmsim.evaluation.TRAIN_SEED_BASE), so no held-out
-    information leaks into the rule.
-    """
-    rotations = []
-    for seed in range(episodes):
-        geology = generate_geology(config, np.random.default_rng(seed))
-        rotations.append(config.stroke_length / (geology.penetration / 1000.0))
-    mean_rotations = float(np.concatenate(rotations).mean())
-    return mean_rotations * config.rolling_distances / config.cutter_life
-
+# The urgency rule started here and now lives in tbmsim.policies (the repo's best rule); it is
+# re-exported so the experiments keep one import.
+__all__ = ["mean_wear_per_stroke", "BundleRule", "HorizonRule", "UrgencyRule"]
 
 class HorizonRule(_Rule):
     """Enter when a cutter is at zero; renew it and every cutter that mean wear would wear out
@@ -68,42 +52,6 @@ class HorizonRule(_Rule):
             return Plan()
         renew = (life <= 0) | (life < self.renew_below())
         return Plan(tuple(np.flatnonzero(renew).tolist()))
-
-
-class UrgencyRule(HorizonRule):
-    """Like :class:`HorizonRule`, but an entry that only has to renew broken inner cutters takes
-    the worn outer ones along only when one of them would fail within ``urgency`` strokes; the
-    span penalty makes a far-away bundle cost up to gamma = 0.1."""
-
-    kind: ClassVar[str] = "urgency"
-    urgency: float = Field(20.0, gt=0, description="Bundle worn cutters failing within this.")
-    span_bonus: float = Field(
-        0.0, ge=0, description="Extra strokes of urgency when the bundle adds no span."
-    )
-
-    @property
-    def name(self) -> str:
-        return (
-            f"{self.kind}(horizon={self.horizon:g}, urgency={self.urgency:g}, "
-            f"span_bonus={self.span_bonus:g})"
-        )
-
-    def __call__(self, observation: np.ndarray) -> Plan:
-        life = np.asarray(observation, dtype=np.float64)
-        if life.min() > 0:
-            return Plan()
-        wear = np.asarray(self.wear)
-        broken = life <= 0
-        worn = ~broken & (life < self.renew_below())
-        if worn.any():
-            soonest = float((life[worn] / wear[worn]).min())
-            both = np.flatnonzero(broken | worn)
-            alone = np.flatnonzero(broken)
-            # The bundle is worth more the less span it adds to what the entry covers anyway.
-            extra_span = (both.max() - both.min()) - (alone.max() - alone.min())
-            if soonest >= self.urgency + self.span_bonus * (1 - extra_span / len(life)):
-                worn[:] = False
-        return Plan(tuple(np.flatnonzero(broken | worn).tolist()))
 
 
 class BundleRule(HorizonRule):
