@@ -108,8 +108,11 @@ class ValidationCallback(BaseCallback):
         on_evaluation: Callable[[int, float], bool] | None = None,
         max_seconds: float | None = None,
         report: Callable[[str], None] | None = None,
+        history_folder: Path | None = None,
     ) -> None:
         super().__init__(verbose=0)
+        # Rewritten after every evaluation so that a crashed or killed run keeps its curve.
+        self.history_folder = history_folder
         self.site = site
         self.eval_every = eval_every
         self.eval_episodes = eval_episodes
@@ -153,6 +156,8 @@ class ValidationCallback(BaseCallback):
             "entries": result.entries_stat.mean,
         }
         self.history.append(row)
+        if self.history_folder is not None:
+            write_history(self.history_folder, self.history)
         for key in VALIDATION_COLUMNS[3:]:
             self.logger.record(f"validation/{key}", row[key])
         self.logger.dump(self.num_timesteps)
@@ -282,6 +287,7 @@ def train_agent(
         on_evaluation=on_evaluation,
         max_seconds=request.max_minutes * 60 if request.max_minutes else None,
         report=report,
+        history_folder=folder,
     )
     model.learn(
         total_timesteps=preset.timesteps,
@@ -290,7 +296,6 @@ def train_agent(
         tb_log_name=f"seed-{seed}",
         reset_num_timesteps=True,
     )
-    write_history(folder, callback.history)
     from tbmsim.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(folder) if (folder / "manifest.json").exists() else None

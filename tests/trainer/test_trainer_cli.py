@@ -219,3 +219,30 @@ def test_results_writes_the_table_3_comparison(td3_model, capsys, tmp_path):
     written = out.read_text()
     assert written.startswith("<!-- written by: python -m trainer results ")
     assert table.strip() in written
+
+
+def test_validation_curve_is_on_disk_after_every_evaluation(small_site, tmp_path):
+    """A run that dies mid-training keeps the evaluations it made."""
+    from trainer.presets import apply_overrides, load_preset
+    from trainer.training import ValidationCallback, build_model
+
+    _, preset = load_preset("cpu-td3")
+    preset = apply_overrides(
+        preset, ["net_arch=[16]", "critic_arch=[16]", "learning_starts=50", "buffer_size=1000"]
+    )
+    model = build_model(preset, small_site, seed=0)
+
+    def crash_on_second(timesteps: int, reward: float) -> bool:
+        if timesteps > 100:
+            raise RuntimeError("simulated crash")
+        return True
+
+    callback = ValidationCallback(
+        small_site, eval_every=100, eval_episodes=1, on_evaluation=crash_on_second,
+        history_folder=tmp_path,
+    )
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        model.learn(total_timesteps=400, callback=callback)
+    with (tmp_path / "validation.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["timesteps"]) for r in rows] == [100, 200]
