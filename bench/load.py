@@ -23,114 +23,32 @@ import asyncio
 import json
 import os
 import platform
-import signal
-import socket
 import sqlite3
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from datetime import UTC, datetime
 from pathlib import Path
-
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tbmsim.checkpoint import Checkpoint, scan_models  # noqa: E402
-from tbmsim.config import SiteConfig  # noqa: E402
+from serving import (  # noqa: E402
+    free_port,
+    make_stand_in,
+    percentiles,
+    pick_model,
+    states,
+    stop,
+    vm_rss_kib,
+    wait_ready,
+)
 
 REQUEST_TIMEOUT_S = 10.0
 DECISIONS = ("accepted", "rejected", "accepted", "accepted")
 # Allocator and cache noise: a level is "no growth" when RSS rose by less than this.
 RSS_TOLERANCE_PCT = 5.0
-
-
-def percentiles(samples_s: list[float]) -> dict[str, float | int]:
-    if not samples_s:
-        return {"count": 0}
-    ms = np.asarray(samples_s) * 1000.0
-    return {
-        "count": len(samples_s),
-        "p50_ms": float(np.percentile(ms, 50)),
-        "p90_ms": float(np.percentile(ms, 90)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "max_ms": float(ms.max()),
-    }
-
-
-def vm_rss_kib(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
-
-
-def make_stand_in(folder: Path) -> Checkpoint:
-    """An untrained TD3 of the cpu-td3 preset's size: latency does not depend on the weights."""
-    from stable_baselines3 import TD3
-
-    from tbmsim.checkpoint import save_checkpoint
-    from tbmsim.env import CutterChangingEnv
-    from trainer.presets import load_preset
-
-    name, preset = load_preset("cpu-td3")
-    env = CutterChangingEnv()
-    model = TD3(
-        "MlpPolicy", env, seed=0, device="cpu", **preset.algorithm_kwargs(env.action_space.shape[0])
-    )
-    return save_checkpoint(
-        model,
-        folder / "stand-in-cpu-td3",
-        model_id="stand-in-cpu-td3",
-        net_arch=list(preset.net_arch),
-        critic_arch=list(preset.critic_arch or preset.net_arch),
-        activation=preset.activation,
-        site_config=SiteConfig().model_dump(),
-        preset=preset.model_dump(mode="json"),
-        preset_name=name,
-        seeds=[0],
-        timesteps=0,
-    )
-
-
-def pick_model(models_dir: Path, model_id: str | None) -> Checkpoint | None:
-    loaded, errors = scan_models(models_dir)
-    for folder, message in errors.items():
-        print(f"skipping {folder}: {message}", file=sys.stderr)
-    if model_id:
-        return loaded.get(model_id)
-    default = models_dir / "DEFAULT"
-    named = default.read_text().strip() if default.is_file() else ""
-    if named in loaded:
-        return loaded[named]
-    return max(loaded.values(), key=lambda c: c.manifest.created_at) if loaded else None
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise SystemExit(f"uvicorn exited with {server.returncode} before it was ready")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
-                if reply.status == 200:
-                    return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit("uvicorn did not become ready in time")
 
 
 def post_bytes(port: int, path: str, body: dict) -> bytes:
@@ -230,23 +148,6 @@ async def run_level(
     start = time.perf_counter()
     await asyncio.gather(*(client(i) for i in range(clients)))
     return time.perf_counter() - start
-
-
-def states(n_cutters: int, count: int, seed: int) -> list[list[float]]:
-    rng = np.random.default_rng(seed)
-    life = rng.uniform(0.0, 1.0, (count, n_cutters))
-    life[life < 0.05] = 0.0
-    return [[round(float(v), 6) for v in row] for row in life]
-
-
-def stop(server: subprocess.Popen) -> None:
-    if server.poll() is None:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=10)
 
 
 def main() -> int:

@@ -26,13 +26,11 @@ import asyncio
 import json
 import os
 import platform
-import socket
 import sqlite3
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -42,70 +40,21 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from serving import (  # noqa: E402
+    cpu_seconds,
+    free_port,
+    make_stand_in,
+    percentiles,
+    pick_model,
+    states,
+    wait_ready,
+)
+
 from app.services.advisor import Advisor  # noqa: E402
-from tbmsim.checkpoint import Checkpoint, save_checkpoint, scan_models  # noqa: E402
-from tbmsim.config import SiteConfig  # noqa: E402
+from tbmsim.checkpoint import Checkpoint  # noqa: E402
 
 TARGET_P50_MS = 2.0
 TARGET_RPS = 500.0
-
-
-def percentiles(samples_s: list[float]) -> dict[str, float]:
-    ms = np.asarray(samples_s) * 1000.0
-    return {
-        "p50_ms": float(np.percentile(ms, 50)),
-        "p90_ms": float(np.percentile(ms, 90)),
-        "p99_ms": float(np.percentile(ms, 99)),
-        "mean_ms": float(ms.mean()),
-        "max_ms": float(ms.max()),
-    }
-
-
-def make_stand_in(folder: Path) -> Checkpoint:
-    from stable_baselines3 import TD3
-
-    from tbmsim.env import CutterChangingEnv
-    from trainer.presets import load_preset
-
-    name, preset = load_preset("cpu-td3")
-    env = CutterChangingEnv()
-    model = TD3(
-        "MlpPolicy", env, seed=0, device="cpu", **preset.algorithm_kwargs(env.action_space.shape[0])
-    )
-    return save_checkpoint(
-        model,
-        folder / "stand-in-cpu-td3",
-        model_id="stand-in-cpu-td3",
-        net_arch=list(preset.net_arch),
-        critic_arch=list(preset.critic_arch or preset.net_arch),
-        activation=preset.activation,
-        site_config=SiteConfig().model_dump(),
-        preset=preset.model_dump(mode="json"),
-        preset_name=name,
-        seeds=[0],
-        timesteps=0,
-    )
-
-
-def pick_model(models_dir: Path, model_id: str | None) -> Checkpoint | None:
-    loaded, errors = scan_models(models_dir)
-    for folder, message in errors.items():
-        print(f"skipping {folder}: {message}", file=sys.stderr)
-    if model_id:
-        return loaded.get(model_id)
-    default = models_dir / "DEFAULT"
-    if default.is_file() and default.read_text().strip() in loaded:
-        return loaded[default.read_text().strip()]
-    if not loaded:
-        return None
-    return max(loaded.values(), key=lambda c: c.manifest.created_at)
-
-
-def states(n_cutters: int, count: int, seed: int) -> list[list[float]]:
-    rng = np.random.default_rng(seed)
-    life = rng.uniform(0.0, 1.0, (count, n_cutters))
-    life[life < 0.05] = 0.0
-    return [[round(float(v), 6) for v in row] for row in life]
 
 
 def time_calls(call, inputs: list, rounds: int) -> list[float]:
@@ -196,33 +145,6 @@ def sqlite_commit_ms(folder: Path, synchronous: str, rounds: int = 200) -> float
         for suffix in ("", "-wal", "-shm"):
             Path(f"{path}{suffix}").unlink(missing_ok=True)
     return float(np.median(samples) * 1000)
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise SystemExit(f"uvicorn exited with {server.returncode} before it was ready")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
-                if reply.status == 200:
-                    return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit("uvicorn did not become ready in time")
 
 
 def healthz_bytes(port: int) -> bytes:
