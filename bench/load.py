@@ -202,7 +202,7 @@ def main() -> int:
     results = []
     totals = {"recommend": 0, "feedback": 0, "requests": 0}
     try:
-        wait_ready(port, server)
+        wait_ready(port, server, timeout=120.0)
         rss_ready = vm_rss_kib(server.pid)
         for clients in levels:
             warm = Level()
@@ -242,7 +242,7 @@ def main() -> int:
             })
         rss_final = vm_rss_kib(server.pid)
     finally:
-        stop(server)
+        stop(server, grace=30.0)
     with sqlite3.connect(database) as conn:
         rows = {
             table: conn.execute(f"SELECT COUNT(*) FROM {table}").fetchone()[0]

@@ -259,7 +259,7 @@ def main() -> int:
         env=env,
     )
     try:
-        wait_ready(port, server)
+        wait_ready(port, server, timeout=120.0)
         # The floor: an endpoint that does nothing, through the same server and client.
         probe = [healthz_bytes(port)] * min(args.requests, 1000)
         asyncio.run(run_clients(port, probe[:100], 1))

@@ -2,7 +2,8 @@
 stopping a uvicorn on loopback, request states, latency percentiles, /proc readings.
 
 Imported by ``bench/load.py`` and ``bench/recommend_latency.py``, which put the repository root
-on ``sys.path`` first (they run as scripts: ``python bench/NAME.py``).
+on ``sys.path`` first (they run as scripts: ``python bench/NAME.py``), and by the service tests
+through ``tests/service_fixtures.py``.
 """
 
 from __future__ import annotations
@@ -102,11 +103,11 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> None:
+def wait_ready(port: int, server: subprocess.Popen, timeout: float = 90.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if server.poll() is not None:
-            raise SystemExit(f"uvicorn exited with {server.returncode} before it was ready")
+            raise RuntimeError(f"uvicorn on port {port} exited with {server.returncode}")
         try:
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
                 if reply.status == 200:
@@ -114,17 +115,19 @@ def wait_ready(port: int, server: subprocess.Popen, timeout: float = 120.0) -> N
         except OSError:
             pass
         time.sleep(0.2)
-    raise SystemExit("uvicorn did not become ready in time")
+    raise RuntimeError(f"uvicorn on port {port} was not ready within {timeout} s")
 
 
-def stop(server: subprocess.Popen) -> None:
-    if server.poll() is None:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=10)
+def stop(server: subprocess.Popen, grace: float = 20.0) -> None:
+    """SIGTERM (uvicorn drains and commits), SIGKILL if it does not exit in time."""
+    if server.poll() is not None:
+        return
+    server.send_signal(signal.SIGTERM)
+    try:
+        server.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        server.wait(timeout=10)
 
 
 def vm_rss_kib(pid: int) -> int | None:

@@ -16,11 +16,10 @@ import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import pytest
 import torch
 from fastapi.testclient import TestClient
+from service_fixtures import SpacesOnly, drop_service_tables
 from stable_baselines3 import TD3
 
 from app.core.config import Settings
@@ -36,20 +35,6 @@ SMALL_SITE = SiteConfig(cutterhead_diameter=1.0)
 SMALL_N = SMALL_SITE.n_cutters
 DEFAULT_N = SiteConfig().n_cutters
 API_KEY = "s3cret-key"
-
-
-class _Spaces(gym.Env):
-    """Only the spaces, for building an SB3 agent whose weights are then set by hand."""
-
-    def __init__(self, obs_size: int, n_cutters: int) -> None:
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (obs_size,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_cutters * n_cutters,), dtype=np.float32)
-
-    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
-        return np.ones(self.observation_space.shape, dtype=np.float32), {}
-
-    def step(self, action):  # pragma: no cover - never stepped
-        raise NotImplementedError
 
 
 def _manifest_fields(model_id: str, site: SiteConfig, **extra) -> dict:
@@ -68,7 +53,7 @@ def _manifest_fields(model_id: str, site: SiteConfig, **extra) -> dict:
 
 def _fixed_plan_model(obs_size: int, targets: dict[int, int], n: int = SMALL_N) -> TD3:
     """A TD3 agent whose actor ignores its input and acts on ``targets`` (cutter -> target)."""
-    model = TD3("MlpPolicy", _Spaces(obs_size, n), policy_kwargs={"net_arch": [16]}, seed=0)
+    model = TD3("MlpPolicy", SpacesOnly(obs_size, n), policy_kwargs={"net_arch": [16]}, seed=0)
     last = model.policy.actor.mu[-2]
     with torch.no_grad():
         last.weight.zero_()
@@ -173,18 +158,6 @@ def postgres_url() -> str:
             pytest.fail("CI=true but TBM_TEST_POSTGRES_URL is not set: PostgreSQL tests must run")
         pytest.skip("TBM_TEST_POSTGRES_URL is not set")
     return url
-
-
-def drop_service_tables(url: str) -> None:
-    from sqlalchemy import create_engine, text
-
-    engine = create_engine(url)
-    try:
-        with engine.begin() as conn:
-            for table in ("feedback", "recommendations", "alembic_version"):
-                conn.execute(text(f"DROP TABLE IF EXISTS {table} CASCADE"))
-    finally:
-        engine.dispose()
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])

@@ -22,6 +22,7 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(1, str(Path(__file__).resolve().parents[1]))  # service_fixtures
 
 from web_support import CHROMIUM, CHROMIUM_ARGS, REPO, build_models, serve  # noqa: E402
 

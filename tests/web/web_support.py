@@ -7,7 +7,6 @@ always proposes the same plan, so what the page must draw is known in advance.
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -17,9 +16,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 import torch
+from service_fixtures import SpacesOnly, free_port
 from stable_baselines3 import TD3
 
 from tbmsim.checkpoint import save_checkpoint
@@ -40,20 +38,8 @@ CHROMIUM_ARGS = [
 ]
 
 
-class _Spaces(gym.Env):
-    def __init__(self, n: int) -> None:
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (n,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (n * n,), dtype=np.float32)
-
-    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
-        return np.ones(self.observation_space.shape, dtype=np.float32), {}
-
-    def step(self, action):  # pragma: no cover - never stepped
-        raise NotImplementedError
-
-
 def _fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
-    model = TD3("MlpPolicy", _Spaces(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    model = TD3("MlpPolicy", SpacesOnly(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
     last = model.policy.actor.mu[-2]
     with torch.no_grad():
         last.weight.zero_()
@@ -111,12 +97,6 @@ def build_models(root: Path) -> Path:
     save_checkpoint(_fixed_plan_model({}), root / "idle", **_manifest_fields("idle"))
     (root / "DEFAULT").write_text("fixed\n", encoding="utf-8")
     return root
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @contextmanager
