@@ -17,9 +17,9 @@ if str(_BENCH) not in sys.path:
     # Appended, not prepended: the scripts in bench/ must not shadow installed modules.
     sys.path.append(str(_BENCH))
 
-from serving import free_port, stop, vm_rss_kib, wait_ready  # noqa: E402
+from serving import free_port  # noqa: E402
 
-__all__ = ["SpacesOnly", "drop_service_tables", "free_port", "stop", "vm_rss_kib", "wait_ready"]
+__all__ = ["SpacesOnly", "drop_service_tables", "free_port"]
 
 SERVICE_TABLES = ("feedback", "recommendations", "alembic_version")
 
