@@ -153,17 +153,17 @@ class PlanOutcome:
 
 def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
     """Per-cutter targets from the flat ``n*n`` action vector; never fails."""
-    rows = np.asarray(action)
-    if rows.dtype.kind != "f":
-        rows = rows.astype(np.float64)
-    rows = rows.reshape(n_cutters, n_cutters)
-    # A row holding NaN has a NaN maximum, which never reaches the threshold: a malformed agent
-    # output leaves the cutter alone. Compared in the action's own precision, so a float32 0.9
-    # counts as reaching 0.9.
-    active = rows.max(axis=1) >= rows.dtype.type(ACT_THRESHOLD)
-    if not active.any():
-        return np.full(n_cutters, LEAVE, dtype=np.intp)
-    return np.where(active, rows.argmax(axis=1), LEAVE).astype(np.intp)
+    flat = np.asarray(action)
+    if flat.dtype.kind != "f":
+        flat = flat.astype(np.float64)
+    flat = flat.reshape(-1)
+    targets = flat.reshape(n_cutters, n_cutters).argmax(axis=1)
+    # A row holding NaN has its argmax on the NaN, which never reaches the threshold: a
+    # malformed agent output leaves the cutter alone. Compared in the action's own precision, so
+    # a float32 0.9 counts as reaching 0.9.
+    reaches = flat[targets + _row_starts(n_cutters)] >= flat.dtype.type(ACT_THRESHOLD)
+    targets[~reaches] = LEAVE
+    return targets
 
 
 def decode(action: np.ndarray, n_cutters: int | None = None) -> Plan:
@@ -194,36 +194,82 @@ def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
     those "who wrote me" pointers to a position nobody wrote gives the life that ends up there;
     pointer jumping resolves every chain in log2(n) numpy steps instead of a loop over rows.
     """
-    original = np.asarray(state, dtype=np.float64)
-    targets = np.asarray(targets)
+    new_state, replaced, sources, _, wrong = apply_targets_fast(
+        np.asarray(state, dtype=np.float64), targets
+    )
+    return PlanOutcome(new_state, replaced, sources, wrong)
+
+
+def apply_targets_fast(
+    original: np.ndarray, targets: np.ndarray
+) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
+    """:func:`apply_targets` without the result object: ``(state after, replaced, inward-moved
+    sources, their targets, wrongly moved sources)``."""
+    targets = np.asarray(targets, dtype=np.intp)
+    # ndarray.nonzero() rather than np.flatnonzero: the wrapper costs more than the work here.
+    acted = (targets != LEAVE).nonzero()[0]
+    return _apply_acted(original, acted, targets[acted])
+
+
+def decode_and_apply(
+    action: np.ndarray, state: np.ndarray
+) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
+    """``apply_targets_fast(state, decode_targets(action, n))`` in one pass, for the
+    environment's step: the decoding's intermediate arrays feed the application directly."""
+    flat = np.asarray(action)
+    if flat.dtype.kind != "f":
+        flat = flat.astype(np.float64)
+    n = state.shape[0]
+    targets = flat.reshape(n, n).argmax(axis=1)
+    # Same rule as decode_targets: a NaN row's argmax is the NaN, which never reaches 0.9.
+    acted = (flat[targets + _row_starts(n)] >= flat.dtype.type(ACT_THRESHOLD)).nonzero()[0]
+    return _apply_acted(state, acted, targets[acted])
+
+
+def _apply_acted(
+    original: np.ndarray, acted: np.ndarray, acted_targets: np.ndarray
+) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
+    """The closed form of :func:`apply_targets` for the acted-on cutters ``acted`` (ascending)
+    and their targets."""
+    if not acted.size:
+        return original.copy(), [], [], [], []
     n = original.shape[0]
-    index = _index(n)
-    acted = targets != LEAVE
-    if not acted.any():
-        return PlanOutcome(original.copy(), [], [], [])
-    replace_mask = targets == index
-    inward_mask = acted & (targets < index)
-    sources = index[inward_mask]
+    inward = acted_targets < acted
+    sources = acted[inward]
+    replaced = acted[acted_targets == acted]
+    wrong = acted[acted_targets > acted].tolist()
     if sources.size:
-        writer = np.full(n, n, dtype=np.intp)
-        np.minimum.at(writer, targets[sources], sources)
-        pointer = np.where(writer < n, writer, index)
-        # Chains are short in practice; stop as soon as every pointer reaches its root.
-        for _ in range(n):
-            jumped = pointer[pointer]
-            if (jumped == pointer).all():
-                break
-            pointer = jumped
-        new_state = original[pointer]
+        destinations = acted_targets[inward]
+        # pointer[j] < n: the cutter that last wrote position j; an unwritten position j points
+        # at j + n, and entries n.. point at themselves. Following a chain ends on the unwritten
+        # position k whose life ends up at j, or one hop further on k + n: taken modulo n both
+        # are k, so no np.where is needed to tell them apart.
+        pointer = _unwritten_pointers(n).copy()
+        np.minimum.at(pointer, destinations, sources)
+        # Each hop of a chain is a different mover, so reaching k takes at most len(sources)
+        # hops: bit_length(len(sources) - 1) doublings cover that; further ones change nothing.
+        for _ in range((sources.size - 1).bit_length()):
+            pointer = pointer[pointer]
+        new_state = original.take(pointer[:n], mode="wrap")
+        new_state[sources] = 1.0
+        sources_list = sources.tolist()
+        destinations_list = destinations.tolist()
     else:
         new_state = original.copy()
-    new_state[replace_mask | inward_mask] = 1.0
-    return PlanOutcome(
-        new_state,
-        index[replace_mask].tolist(),
-        sources.tolist(),
-        index[targets > index].tolist(),
-    )
+        sources_list = destinations_list = []
+    new_state[replaced] = 1.0
+    return new_state, replaced.tolist(), sources_list, destinations_list, wrong
+
+
+_UNWRITTEN: dict[int, np.ndarray] = {}
+
+
+def _unwritten_pointers(n: int) -> np.ndarray:
+    pointers = _UNWRITTEN.get(n)
+    if pointers is None:
+        pointers = _UNWRITTEN[n] = np.concatenate([np.arange(n), np.arange(n)]) + n
+        pointers.flags.writeable = False
+    return pointers
 
 
 _INDEX: dict[int, np.ndarray] = {}
@@ -235,6 +281,17 @@ def _index(n: int) -> np.ndarray:
         index = _INDEX[n] = np.arange(n)
         index.flags.writeable = False
     return index
+
+
+_ROW_STARTS: dict[int, np.ndarray] = {}
+
+
+def _row_starts(n: int) -> np.ndarray:
+    starts = _ROW_STARTS.get(n)
+    if starts is None:
+        starts = _ROW_STARTS[n] = np.arange(n) * n
+        starts.flags.writeable = False
+    return starts
 
 
 def apply_plan(state: np.ndarray, plan: Plan) -> PlanOutcome:

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from tbmsim.actions import Plan, PlanOutcome, apply_targets, decode_targets
+from tbmsim.actions import Plan, apply_targets_fast, decode_and_apply
 from tbmsim.config import SiteConfig, build_config
 from tbmsim.geology import Geology, generate_geology, load_geology_log
 from tbmsim.reward import bearing_failure, reward
@@ -94,6 +94,7 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = spaces.Box(0.0, 1.0, (n,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (n * n,), dtype=np.float32)
         self._wear_per_rotation = self.config.rolling_distances / self.config.cutter_life
+        self._paper_bearing_check = self.config.bearing_check_mode == "paper"
         self.geology: Geology | None = None
         self.state = np.ones(n, dtype=np.float64)
         self.stroke = 0
@@ -110,6 +111,7 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         # Per-stroke wear of every cutter in one vectorised product; step() then only subtracts.
         rotations = self.config.stroke_length / (g.penetration / 1000.0)
         self._wear = rotations[:, None] * self._wear_per_rotation[None, :]
+        self._blocky_broken = [b.tolist() for b in g.blocky_broken]
         self._per_stroke = list(
             zip(
                 g.jv.tolist(),
@@ -117,7 +119,6 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
                 g.fpi.tolist(),
                 g.thrust.tolist(),
                 g.penetration.tolist(),
-                [b.tolist() for b in g.blocky_broken],
                 strict=True,
             )
         )
@@ -129,33 +130,43 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         }
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        return self._step_targets(decode_targets(action, self.n_cutters))
+        self._check_running()
+        return self._finish_stroke(*decode_and_apply(action, self.state))
 
     def step_plan(self, plan: Plan) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Step with a :class:`Plan` instead of an action vector (same semantics)."""
-        return self._step_targets(plan.to_targets(self.n_cutters))
+        self._check_running()
+        return self._finish_stroke(*apply_targets_fast(self.state, plan.to_targets(self.n_cutters)))
 
-    def _step_targets(self, targets: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+    def _check_running(self) -> None:
         if self.geology is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         if self.stroke >= len(self.geology):
             raise gym.error.ResetNeeded("the episode has ended; call reset()")
+
+    def _finish_stroke(
+        self,
+        state: np.ndarray,
+        replaced: list[int],
+        inward: list[int],
+        destinations: list[int],
+        wrong: list[int],
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Reward the state after the action, then bore the stroke."""
         s = self.stroke
-        outcome: PlanOutcome = apply_targets(self.state, targets)
-        state = outcome.state
-        moved = outcome.moved
-        config = self.config
-        blocky = self.geology.blocky_broken
-        if config.bearing_check_mode == "paper":
-            failed = s > 0 and bearing_failure(state, blocky[s - 1])
+        moved = sorted(inward + wrong) if wrong else inward
+        blocky = self._blocky_broken
+        if self._paper_bearing_check:
+            failed = s > 0 and bool(blocky[s - 1]) and bearing_failure(state, blocky[s - 1])
         else:
-            failed = bearing_failure(state, blocky[s])
-        r = reward(state, outcome.replaced, moved, failed, config)
+            failed = bool(blocky[s]) and bearing_failure(state, blocky[s])
+        r = reward(state, replaced, moved, failed, self.config)
         good = int(np.count_nonzero(state))
 
         state -= self._wear[s]
         np.maximum(state, 0.0, out=state)
-        jv, ucs, fpi, thrust, penetration, broken = self._per_stroke[s]
+        jv, ucs, fpi, thrust, penetration = self._per_stroke[s]
+        broken = blocky[s]
         if broken:
             state[broken] = 0.0
         self.state = state
@@ -169,13 +180,11 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
             "thrust": thrust,
             "penetration": penetration,
             "blocky_broken": broken,
-            "replaced": outcome.replaced,
+            "replaced": replaced,
             "moved": moved,
-            "moves": list(
-                zip(outcome.moved_inward, targets[outcome.moved_inward].tolist(), strict=True)
-            ),
-            "wrong_moved": outcome.moved_wrong,
-            "bearing_failure": bool(failed),
+            "moves": list(zip(inward, destinations, strict=True)),
+            "wrong_moved": wrong,
+            "bearing_failure": failed,
             "good_cutters": good,
         }
         terminated = self.stroke >= len(self.geology)

@@ -40,12 +40,12 @@ def reward(
         return float(config.bearing_failure_penalty)
     if not replaced and not moved:
         return n_good / n
-    w = config.cutter_weight_list
+    weight = config.cutter_weight_list.__getitem__
     c_w = config.cutter_weight_sum
-    c_rw = sum(w[i] for i in replaced)
-    c_mw = sum(w[i] for i in moved)
-    acted = [*replaced, *moved]
+    c_rw = sum(map(weight, replaced))
+    c_mw = sum(map(weight, moved))
     # d_c = max - min of the acted-on indices; the published code adds 1 (SPEC.md follows it).
+    acted = [*replaced, *moved]
     d_c = max(acted) - min(acted)
     return (
         n_good / n

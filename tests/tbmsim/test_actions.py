@@ -129,3 +129,54 @@ def test_closed_form_matches_sequential_application_on_random_plans():
         assert out.replaced == [i for i in range(n) if targets[i] == i]
         assert out.moved_inward == [i for i in range(n) if 0 <= targets[i] < i]
         assert out.moved_wrong == [i for i in range(n) if targets[i] > i]
+
+
+def sequential(state, targets):
+    expected = np.asarray(state, dtype=np.float64).copy()
+    for i in range(len(targets) - 1, -1, -1):
+        j = targets[i]
+        if j == i:
+            expected[i] = 1.0
+        elif 0 <= j < i:
+            expected[j] = expected[i]
+            expected[i] = 1.0
+    return expected
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 31, 32, 33, 41, 64])
+def test_longest_chains_resolve(n):
+    # Every cutter but the centre one moves one position inward: the life that ends up at 0
+    # comes from n - 1 in n - 1 hops, the most pointer jumping ever has to resolve.
+    state = np.linspace(0.1, 0.9, n)
+    targets = np.arange(n) - 1
+    after = apply_targets(state, targets).state
+    np.testing.assert_array_equal(after, sequential(state, targets))
+    assert after[0] == state[-1]
+
+
+def test_fused_decode_and_apply_matches_the_two_steps():
+    from tbmsim.actions import decode_and_apply
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 41):
+        for trial in range(300):
+            state = rng.uniform(0, 1, n)
+            kind = trial % 4
+            if kind == 0:  # uniform in [-1, 1]: most rows act
+                a = rng.uniform(-1, 1, n * n).astype(np.float32)
+            elif kind == 1:  # saturated outputs: ties on 1.0 go to the first one
+                a = np.clip(rng.normal(0, 2, n * n), -1, 1).astype(np.float32)
+            elif kind == 2:  # NaN here and there, in float64
+                a = rng.uniform(-1, 1, n * n)
+                a[rng.random(n * n) < 0.1] = np.nan
+            else:  # integers
+                a = rng.integers(-1, 2, n * n)
+            targets = decode_targets(a, n)
+            two_steps = apply_targets(state, targets)
+            after, replaced, inward, destinations, wrong = decode_and_apply(a, state)
+            np.testing.assert_array_equal(after, two_steps.state)
+            np.testing.assert_array_equal(after, sequential(state, targets))
+            assert replaced == two_steps.replaced
+            assert inward == two_steps.moved_inward
+            assert destinations == targets[inward].tolist()
+            assert wrong == two_steps.moved_wrong
