@@ -13,6 +13,7 @@ the online networks, which is how Stable-Baselines3 initialises them.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -20,6 +21,7 @@ import re
 import stat
 import subprocess
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,6 +31,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from torch import nn
+from torch.nn import functional as F
 
 from tbmsim.config import ConfigError, SiteConfig, build_config
 
@@ -162,6 +165,36 @@ def _mlp(layers: list[nn.Linear], activation: str, *, after_last: bool) -> nn.Se
     return nn.Sequential(*modules)
 
 
+def _forward_steps(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The same computation as calling ``module`` (a Sequential of Linear, ReLU and Tanh), as
+    the bare tensor functions: ``nn.Module.__call__`` checks for hooks on every layer, which
+    costs as much as the small layers themselves. The kernels are the modules' own, so the
+    outputs are bit-identical."""
+    steps: list[Callable[[torch.Tensor], torch.Tensor]] = []
+
+    def flatten(part: nn.Module) -> None:
+        if isinstance(part, nn.Sequential):
+            for child in part:
+                flatten(child)
+        elif isinstance(part, nn.Linear):
+            steps.append(functools.partial(F.linear, weight=part.weight, bias=part.bias))
+        elif isinstance(part, nn.ReLU):
+            steps.append(torch.relu)
+        elif isinstance(part, nn.Tanh):
+            steps.append(torch.tanh)
+        else:
+            steps.append(part)
+
+    flatten(module)
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        for step in steps:
+            x = step(x)
+        return x
+
+    return forward
+
+
 def _hidden_sizes(layers: list[nn.Linear]) -> list[int]:
     return [layer.out_features for layer in layers]
 
@@ -172,6 +205,12 @@ class _Networks:
     critic: nn.Module | None
     critic_takes_action: bool
     clip_actions: bool
+    actor_forward: Callable[[torch.Tensor], torch.Tensor] = field(init=False)
+    critic_forward: Callable[[torch.Tensor], torch.Tensor] | None = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.actor_forward = _forward_steps(self.actor)
+        self.critic_forward = None if self.critic is None else _forward_steps(self.critic)
 
 
 def _build_networks(manifest: Manifest, weights: dict[str, torch.Tensor]) -> _Networks:
@@ -307,7 +346,7 @@ class Checkpoint:
         """The deterministic action (flat ``n*n`` float32), as SB3's ``predict(deterministic)``."""
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():
-            action = self._networks.actor(obs)[0].numpy()
+            action = self._networks.actor_forward(obs)[0].numpy()
         low, high = self._action_low, self._action_high
         if self._networks.clip_actions:
             action = np.clip(action, low, high)
@@ -318,18 +357,22 @@ class Checkpoint:
             action = low + (0.5 * (action + 1.0) * (high - low))
         return action.astype(np.float32)
 
-    @property
+    @functools.cached_property
     def _action_low(self) -> np.ndarray:
-        return np.full(self.action_size, -1.0, dtype=np.float32)
+        low = np.full(self.action_size, -1.0, dtype=np.float32)
+        low.flags.writeable = False
+        return low
 
-    @property
+    @functools.cached_property
     def _action_high(self) -> np.ndarray:
-        return np.full(self.action_size, 1.0, dtype=np.float32)
+        high = np.full(self.action_size, 1.0, dtype=np.float32)
+        high.flags.writeable = False
+        return high
 
     def q_value(self, observation: np.ndarray, action: np.ndarray | None = None) -> float | None:
         """Q(s, a) of the first critic (TD3, DDPG, SAC) or V(s) of the value net (PPO, A2C)."""
         nets = self._networks
-        if nets.critic is None or not self.manifest.critic_trained:
+        if nets.critic_forward is None or not self.manifest.critic_trained:
             return None
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():
@@ -337,9 +380,9 @@ class Checkpoint:
                 if action is None:
                     raise ValueError("action: a Q value needs the action")
                 act = self._tensor(action, self.action_size, "action")
-                value = nets.critic(torch.cat([obs, act], dim=1))
+                value = nets.critic_forward(torch.cat([obs, act], dim=1))
             else:
-                value = nets.critic(obs)
+                value = nets.critic_forward(obs)
         return float(value.reshape(-1)[0])
 
 
