@@ -48,14 +48,24 @@ class RecommendationWriter:
         self._queue.put((row, done))
         done.result(timeout=self.store_timeout_s)
 
-    async def store_async(self, row: dict[str, Any]) -> None:
-        """The same from the event loop, without a worker thread: each handoff between threads
-        costs a scheduler wake-up, several milliseconds on busy shared cores."""
+    def submit(self, row: dict[str, Any]) -> Future[None]:
+        """Hand one recommendation to the writer; the future is done once it is committed.
+        The event loop can go on with the answer meanwhile and then :meth:`committed` it."""
         if not self._accepting:
             raise WriterStoppedError("the service is shutting down")
         done: Future[None] = Future()
         self._queue.put((row, done))
+        return done
+
+    async def committed(self, done: Future[None]) -> None:
+        """Wait on the event loop, without a worker thread, for a :meth:`submit`'s commit (raise
+        if it failed): each handoff between threads costs a scheduler wake-up, several
+        milliseconds on busy shared cores."""
         await asyncio.wait_for(asyncio.wrap_future(done), timeout=self.store_timeout_s)
+
+    async def store_async(self, row: dict[str, Any]) -> None:
+        """:meth:`store` from the event loop."""
+        await self.committed(self.submit(row))
 
     def close(self) -> None:
         """Commit what is queued, then stop the thread."""

@@ -98,6 +98,7 @@ class Advisor:
         self._rule = best_rule()
         # Rules that read site facts (the urgency rule's mean wear) are built once per site.
         self._rules_by_site: dict[str, Any] = {SiteConfig().model_dump_json(): self._rule}
+        self._rules_by_config: dict[int, tuple[SiteConfig, Any]] = {}
 
     @property
     def rule_name(self) -> str:
@@ -110,10 +111,18 @@ class Advisor:
     def rule_for(self, config: SiteConfig | None) -> Any:
         if config is None:
             return self._rule
+        # A checkpoint keeps its SiteConfig object, so the same object comes back on every
+        # request: found by identity, the site is not serialised again per request.
+        known = self._rules_by_config.get(id(config))
+        if known is not None and known[0] is config:
+            return known[1]
         key = config.model_dump_json()
         rule = self._rules_by_site.get(key)
         if rule is None:
             rule = self._rules_by_site[key] = best_rule(config=config)
+        if len(self._rules_by_config) < 64:
+            # The config is held here, so its id cannot be reused by another object.
+            self._rules_by_config[id(config)] = (config, rule)
         return rule
 
     def rule_plan(
@@ -122,12 +131,14 @@ class Advisor:
         previous_after: np.ndarray | None = None,
         config: SiteConfig | None = None,
     ) -> Plan:
-        # A private copy per call: some rules keep the last stroke's state, and requests run
-        # concurrently.
-        rule = self.rule_for(config).model_copy()
-        rule.reset()
-        if previous_after is not None:
-            rule.remember(previous_after)
+        rule = self.rule_for(config)
+        if rule.uses_history:
+            # A private copy per call: such a rule keeps the last stroke's state, and requests
+            # run concurrently. A rule without memory is frozen and shared as it is.
+            rule = rule.model_copy()
+            rule.reset()
+            if previous_after is not None:
+                rule.remember(previous_after)
         plan = rule(life)
         if not isinstance(plan, Plan):
             plan = decode(np.asarray(plan), life.shape[0])

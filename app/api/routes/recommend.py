@@ -149,15 +149,13 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
         "request": body.model_dump(mode="json"),
     }
     try:
-        await services.writer.store_async(row)
+        pending = services.writer.submit(row)
     except Exception as err:  # noqa: BLE001 - not stored means not answered
-        raise HTTPException(
-            status.HTTP_503_SERVICE_UNAVAILABLE,
-            detail=f"the recommendation could not be stored ({type(err).__name__}); try again",
-        ) from None
+        raise _not_stored(err) from None
     fields = _scored_fields(scored)
     fields["warnings"] = warnings
-    return Recommendation(
+    # Built while the writer thread commits the row and waits for the disk, not after.
+    recommendation = Recommendation(
         recommendation_id=row["id"],
         created_at=row["created_at"],
         model=ModelRef(id=checkpoint.model_id, algorithm=checkpoint.algorithm),
@@ -168,6 +166,18 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
         tbm_id=body.tbm_id,
         stroke=body.stroke,
         **fields,
+    )
+    try:
+        await services.writer.committed(pending)
+    except Exception as err:  # noqa: BLE001 - not stored means not answered
+        raise _not_stored(err) from None
+    return recommendation
+
+
+def _not_stored(err: Exception) -> HTTPException:
+    return HTTPException(
+        status.HTTP_503_SERVICE_UNAVAILABLE,
+        detail=f"the recommendation could not be stored ({type(err).__name__}); try again",
     )
 
 
