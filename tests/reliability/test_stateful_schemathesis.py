@@ -89,6 +89,7 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
     schema = schemathesis.openapi.from_dict(with_links(app.openapi()))
     schema.app = app
     seen: dict[str, int] = {}
+    issued: set[str] = set()
 
     database = tmp_path / "stateful.sqlite"
 
@@ -108,6 +109,18 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
             body = case.body
             if case.path == "/recommend" and isinstance(body, dict):
                 body["tbm_id"] = f"S{len(str(body)) % 2}"
+            if case.path == "/feedback" and case.method == "POST" and isinstance(body, dict):
+                # A generated decision and plan rarely agree ("modified" needs a performed
+                # plan, the others refuse one). Where the link carried a real recommendation
+                # id over (a generated one is never among those issued), the rest of the body
+                # is made consistent, so that a followed link reaches 201.
+                if body.get("recommendation_id") in issued:
+                    body["decision"] = "rejected"
+                    body.pop("performed", None)
+                    for text in ("operator", "comment"):
+                        value = body.get(text)
+                        if not isinstance(value, str) or "\x00" in value or len(value) > 200:
+                            body.pop(text, None)
             if case.path in ("/recommend", "/evaluate") and isinstance(body, dict):
                 life = body.get("cutter_life")
                 if isinstance(life, list) and len(life) % 2 == 0:
@@ -125,6 +138,8 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
         def after_call(self, response, case):
             key = f"{case.method} {case.path} {response.status_code}"
             seen[key] = seen.get(key, 0) + 1
+            if case.path == "/recommend" and response.status_code == 200:
+                issued.add(json.loads(response.content)["recommendation_id"])
             body = case.body if isinstance(case.body, dict) else {}
             if case.path == "/feedback" and case.method == "POST" and response.status_code == 201:
                 # Only a recommendation id carried over by the link can be accepted.
