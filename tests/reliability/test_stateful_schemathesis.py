@@ -109,18 +109,22 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
             body = case.body
             if case.path == "/recommend" and isinstance(body, dict):
                 body["tbm_id"] = f"S{len(str(body)) % 2}"
-            if case.path == "/feedback" and case.method == "POST" and isinstance(body, dict):
-                # A generated decision and plan rarely agree ("modified" needs a performed
-                # plan, the others refuse one). Where the link carried a real recommendation
-                # id over (a generated one is never among those issued), the rest of the body
-                # is made consistent, so that a followed link reaches 201.
-                if body.get("recommendation_id") in issued:
-                    body["decision"] = "rejected"
-                    body.pop("performed", None)
-                    for text in ("operator", "comment"):
-                        value = body.get(text)
-                        if not isinstance(value, str) or "\x00" in value or len(value) > 200:
-                            body.pop(text, None)
+            # A generated decision and plan rarely agree ("modified" needs a performed plan,
+            # the others refuse one). Where the link carried a real recommendation id over (a
+            # generated one is never among those issued), the rest of the body is made
+            # consistent, so that a followed link reaches 201.
+            if (
+                case.path == "/feedback"
+                and case.method == "POST"
+                and isinstance(body, dict)
+                and body.get("recommendation_id") in issued
+            ):
+                body["decision"] = "rejected"
+                body.pop("performed", None)
+                for text in ("operator", "comment"):
+                    value = body.get(text)
+                    if not isinstance(value, str) or "\x00" in value or len(value) > 200:
+                        body.pop(text, None)
             if case.path in ("/recommend", "/evaluate") and isinstance(body, dict):
                 life = body.get("cutter_life")
                 if isinstance(life, list) and len(life) % 2 == 0:
