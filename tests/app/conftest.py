@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from app_support import DEFAULT_N, SMALL_N, SMALL_SITE
 from fastapi.testclient import TestClient
 from service_fixtures import SpacesOnly, drop_service_tables
 from stable_baselines3 import TD3
@@ -29,13 +30,6 @@ from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 
 torch.set_num_threads(1)
-
-# 1 m head with 0.1 m tracks: round(4.5) + 1 = 5 cutters.
-SMALL_SITE = SiteConfig(cutterhead_diameter=1.0)
-SMALL_N = SMALL_SITE.n_cutters
-DEFAULT_N = SiteConfig().n_cutters
-API_KEY = "s3cret-key"
-
 
 def _manifest_fields(model_id: str, site: SiteConfig, **extra) -> dict:
     return {
@@ -170,10 +164,3 @@ def storage_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]
     drop_service_tables(url)
     yield url
     drop_service_tables(url)
-
-
-def full_life(n: int = DEFAULT_N, **changes: float) -> list[float]:
-    life = [1.0] * n
-    for key, value in changes.items():
-        life[int(key.lstrip("c"))] = value
-    return life

@@ -7,7 +7,7 @@ import io
 import json
 
 import pytest
-from conftest import API_KEY, SMALL_N, full_life
+from app_support import API_KEY, SMALL_N, full_life
 
 
 def _recommend(client, tbm_id: str = "TBM-1", model: str = "small-idle", **extra) -> str:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import API_KEY, SMALL_N, full_life
+from app_support import API_KEY, SMALL_N, full_life
 from pydantic import ValidationError
 
 from app.core.config import DEFAULT_DATABASE_URL, Settings

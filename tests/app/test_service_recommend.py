@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import DEFAULT_N, SMALL_N, SMALL_SITE, full_life
+from app_support import DEFAULT_N, SMALL_N, SMALL_SITE, full_life
 
 from app.db.models import Recommendation
 from tbmsim.actions import Plan, apply_plan, decode

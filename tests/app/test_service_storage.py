@@ -12,7 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from conftest import SMALL_N
+from app_support import SMALL_N
 from sqlalchemy import inspect, select, text
 from sqlalchemy.exc import IntegrityError
 

@@ -15,6 +15,7 @@ import json
 import sqlite3
 
 import schemathesis
+from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
 from reliability_support import ACTIVE_ID, API_KEY, DEFAULT_N, SMALL_ID, SMALL_N
 from schemathesis.checks import not_a_server_error
@@ -90,6 +91,7 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
     schema.app = app
     seen: dict[str, int] = {}
     issued: set[str] = set()
+    linked: list[str] = []
 
     database = tmp_path / "stateful.sqlite"
 
@@ -119,6 +121,7 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
                 and isinstance(body, dict)
                 and body.get("recommendation_id") in issued
             ):
+                linked.append(body["recommendation_id"])
                 body["decision"] = "rejected"
                 body.pop("performed", None)
                 for text in ("operator", "comment"):
@@ -164,12 +167,50 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
             suppress_health_check=list(HealthCheck),
         )
     )
-    accepted = seen.get("POST /feedback 201", 0)
     assert seen.get("POST /recommend 200", 0) > 0
-    # The link did its job: feedback on a real recommendation was recorded.
-    assert accepted > 0
+    # Whether Hypothesis follows the feedback link in a run depends on the service's answers
+    # (fresh ids and timestamps), so the links themselves are also followed by hand, once,
+    # exactly as the spec states them: a recommendation's id must make feedback that is then
+    # listed and exported.
+    spec = with_links(app.openapi())
+    to_feedback = spec["paths"]["/recommend"]["post"]["responses"]["200"]["links"]
+    from_feedback = spec["paths"]["/feedback"]["post"]["responses"]["201"]["links"]
+    with TestClient(app) as client:
+        recommendation = client.post("/recommend", json={"cutter_life": [0.5] * DEFAULT_N})
+        assert recommendation.status_code == 200
+        body = {
+            field: follow(expression, recommendation.json())
+            for field, expression in to_feedback["FeedbackOnIt"]["requestBody"].items()
+        }
+        feedback = client.post(
+            "/feedback", json={**body, "decision": "accepted"}, headers={"X-API-Key": API_KEY}
+        )
+        assert feedback.status_code == 201, feedback.text
+        for link, path in (("Listed", "/feedback"), ("Exported", "/feedback/export")):
+            query = {
+                name.removeprefix("query."): follow(expression, feedback.json())
+                for name, expression in from_feedback[link]["parameters"].items()
+            }
+            listed = client.get(path, params=query)
+            assert listed.status_code == 200
+            assert recommendation.json()["recommendation_id"] in listed.text
     figures(
         "stateful_schemathesis",
-        {"calls": sum(seen.values()), "by_operation_and_status": dict(sorted(seen.items())),
-         "server_errors": sum(v for k, v in seen.items() if k.endswith(" 500"))},
+        {
+            "calls": sum(seen.values()),
+            "by_operation_and_status": dict(sorted(seen.items())),
+            "server_errors": sum(v for k, v in seen.items() if k.endswith(" 500")),
+            "feedback_on_linked_ids": len(linked),
+        },
     )
+
+
+def follow(expression: str, response_body: dict) -> object:
+    """The value an OpenAPI runtime expression ``$response.body#/a/b`` names in a body."""
+    prefix = "$response.body#"
+    assert expression.startswith(prefix), expression
+    value: object = response_body
+    for part in expression.removeprefix(prefix).strip("/").split("/"):
+        assert isinstance(value, dict)
+        value = value[part]
+    return value
