@@ -12,8 +12,9 @@ timeout or not.
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,14 @@ class Database:
     def __init__(self, url: str, sqlite_synchronous: str = "FULL") -> None:
         self.url = url
         self.engine = make_engine(url, sqlite_synchronous)
+        # SQLite has one writer. Threads of this process that wait for it in SQLite's busy
+        # handler sleep in growing steps (up to 100 ms) and wake late: under 16 concurrent
+        # feedback writes that made p99 over a second. Waiting on a lock here instead, each
+        # wakes as soon as the writer before it commits. Other processes still meet the busy
+        # timeout; PostgreSQL locks rows, not the database, and gets no lock here.
+        self._write_lock: AbstractContextManager[Any] = (
+            threading.RLock() if self.engine.dialect.name == "sqlite" else nullcontext()
+        )
         self._write_engine = self.engine.execution_options(**{_WRITE_OPTION: True})
         self._single_read_engine = self.engine.execution_options(**{_SINGLE_READ_OPTION: True})
         self._read = sessionmaker(self.engine, expire_on_commit=False)
@@ -95,7 +104,7 @@ class Database:
     @contextmanager
     def writing(self) -> Iterator[Session]:
         """A session whose transaction commits on leaving the block (rolled back on error)."""
-        with self._write() as session, session.begin():
+        with self._write_lock, self._write() as session, session.begin():
             yield session
 
     @contextmanager
@@ -110,7 +119,7 @@ class Database:
     def write_connection(self) -> Iterator[Connection]:
         """A Core connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite), committed
         on leaving the block, rolled back on error."""
-        with self._write_engine.begin() as conn:
+        with self._write_lock, self._write_engine.begin() as conn:
             yield conn
 
     def ping(self) -> None:
