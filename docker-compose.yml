@@ -37,6 +37,8 @@ services:
       TBM_API_KEY: ${TBM_API_KEY:-}
       TBM_CORS_ORIGINS: ${TBM_CORS_ORIGINS:-}
       TBM_LOG_LEVEL: ${TBM_LOG_LEVEL:-INFO}
+      # A site's own tuned rule settings: a path inside the container (mount the file).
+      TBM_RULE_SETTINGS: ${TBM_RULE_SETTINGS:-}
     volumes:
       - ./models:/srv/models:ro
       - recommender-data:/srv/data
@@ -69,6 +71,8 @@ services:
       TBM_API_KEY: ${TBM_API_KEY:-}
       TBM_CORS_ORIGINS: ${TBM_CORS_ORIGINS:-}
       TBM_LOG_LEVEL: ${TBM_LOG_LEVEL:-INFO}
+      # A site's own tuned rule settings: a path inside the container (mount the file).
+      TBM_RULE_SETTINGS: ${TBM_RULE_SETTINGS:-}
     depends_on:
       postgres:
         condition: service_healthy

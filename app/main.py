@@ -62,9 +62,15 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         raise
     registry = ModelRegistry(settings.models_dir, settings.active_model)
     registry.reload()
+    try:
+        advisor = Advisor(settings.rule_settings)
+    except ValueError as err:
+        log.error("TBM_RULE_SETTINGS: %s", err)
+        database.dispose()
+        raise
     app.state.database = database
     app.state.registry = registry
-    app.state.advisor = Advisor()
+    app.state.advisor = advisor
     app.state.writer = RecommendationWriter(database)
     log.info(
         "serving with database %s, models from %s, baseline %s",

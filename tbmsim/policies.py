@@ -14,7 +14,7 @@ from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
 from tbmsim.actions import Move, Plan, apply_plan
 from tbmsim.config import SiteConfig
@@ -34,6 +34,7 @@ __all__ = [
     "load_rule_settings",
     "rule_policies",
     "best_rule",
+    "load_best_rule",
 ]
 
 RULE_SETTINGS_PATH = Path(str(resources.files("tbmsim") / "rule_settings.yaml"))
@@ -315,11 +316,40 @@ def rule_policies(path: str | Path | None = None, config: SiteConfig | None = No
 
 def best_rule(path: str | Path | None = None, config: SiteConfig | None = None) -> _Rule:
     """The rule that scored best on the training seeds when tuned (the threshold rule with
-    x=0, y=0.5 when the settings file names none). The settings are tuned for the default
-    site; ``config`` adapts the site facts a rule reads (mean wear), not its parameters."""
+    x=0, y=0.5 when the settings file names none). The repo's settings are tuned for the
+    default site (``python -m tbmsim tune-rules --site FILE --out FILE`` tunes them for
+    another); ``config`` adapts the site facts a rule reads (mean wear), not its parameters."""
     path = Path(path) if path is not None else RULE_SETTINGS_PATH
     raw = yaml.safe_load(path.read_text(encoding="utf-8")) if path.exists() else None
     if raw and raw.get("best") in RULE_KINDS:
         kind = raw["best"]
         return make_rule(kind, config, **raw["rules"][kind].get("params", {}))
     return ThresholdRule(x=0.0, k=0, y=0.5)
+
+
+def load_best_rule(path: str | Path, config: SiteConfig | None = None) -> _Rule:
+    """:func:`best_rule` from a settings file someone named (a site's own tuning): a missing,
+    unreadable or malformed file is a :class:`ValueError` naming the file and what is wrong,
+    never a silent fallback to another rule."""
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise ValueError(f"{path}: cannot read rule settings ({err})") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("rules"), dict):
+        raise ValueError(f"{path}: not a rule settings file (no 'rules' mapping)")
+    kind = raw.get("best")
+    if kind not in RULE_KINDS:
+        raise ValueError(f"{path}: best: {kind!r} is not one of {', '.join(RULE_KINDS)}")
+    entry = raw["rules"].get(kind)
+    params = entry.get("params", {}) if isinstance(entry, dict) else None
+    if not isinstance(params, dict):
+        raise ValueError(f"{path}: rules.{kind}.params: missing or not a mapping")
+    try:
+        return make_rule(kind, config, **params)
+    except ValidationError as err:
+        problems = "; ".join(
+            f"rules.{kind}.params.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+            for e in err.errors()
+        )
+        raise ValueError(f"{path}: {problems}") from None

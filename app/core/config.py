@@ -44,6 +44,12 @@ class Settings(BaseSettings):
         "process but not a power cut or an OS crash. Ignored on PostgreSQL.",
     )
     torch_threads: int = Field(1, ge=1, le=64, description="torch threads for inference.")
+    rule_settings: Path | None = Field(
+        None,
+        description="Rule settings YAML the baseline rule comes from (a site's own "
+        "`python -m tbmsim tune-rules --site ... --out FILE`); unset: the repo's, tuned for the "
+        "default site.",
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
     @field_validator("cors_origins", mode="before")
@@ -58,7 +64,7 @@ class Settings(BaseSettings):
     def _upper_level(cls, value: object) -> object:
         return value.upper() if isinstance(value, str) else value
 
-    @field_validator("active_model", "api_key", mode="before")
+    @field_validator("active_model", "api_key", "rule_settings", mode="before")
     @classmethod
     def _empty_is_unset(cls, value: object) -> object:
         # docker compose passes `TBM_API_KEY=` for an unset variable; that must not mean "".

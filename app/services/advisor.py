@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,7 +19,7 @@ import numpy as np
 from tbmsim.actions import Plan, apply_plan, decode
 from tbmsim.checkpoint import Checkpoint
 from tbmsim.config import SiteConfig
-from tbmsim.policies import best_rule
+from tbmsim.policies import best_rule, load_best_rule
 from tbmsim.reward import bearing_failure, reward
 
 __all__ = ["Advice", "Advisor", "ScoredPlan", "plan_moves", "score_plan"]
@@ -94,8 +95,11 @@ class Advice:
 class Advisor:
     """Scores the model's plan and the best rule's plan for one state."""
 
-    def __init__(self) -> None:
-        self._rule = best_rule()
+    def __init__(self, rule_settings: Path | None = None) -> None:
+        """``rule_settings``: a site's own tuned rule settings (a bad file is a ValueError);
+        None: the repo's."""
+        self._rule_settings = rule_settings
+        self._rule = best_rule() if rule_settings is None else load_best_rule(rule_settings)
         # Rules that read site facts (the urgency rule's mean wear) are built once per site.
         self._rules_by_site: dict[str, Any] = {SiteConfig().model_dump_json(): self._rule}
         self._rules_by_config: dict[int, tuple[SiteConfig, Any]] = {}
@@ -119,7 +123,11 @@ class Advisor:
         key = config.model_dump_json()
         rule = self._rules_by_site.get(key)
         if rule is None:
-            rule = self._rules_by_site[key] = best_rule(config=config)
+            rule = self._rules_by_site[key] = (
+                best_rule(config=config)
+                if self._rule_settings is None
+                else load_best_rule(self._rule_settings, config)
+            )
         if len(self._rules_by_config) < 64:
             # The config is held here, so its id cannot be reused by another object.
             self._rules_by_config[id(config)] = (config, rule)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from app_support import DEFAULT_N, SMALL_N, SMALL_SITE, full_life
@@ -315,3 +317,53 @@ def test_several_moves_onto_one_position_are_flagged(client):
         "cutters 4, 3 are all moved onto position 1; only the last (from 3) stays, the others "
         "are taken out again"
     ]
+
+
+def test_a_sites_own_rule_settings_give_the_baseline(make_client, tmp_path):
+    settings = tmp_path / "site_rules.yaml"
+    settings.write_text(
+        "best: threshold\nrules:\n  threshold:\n    params: {x: 0.0, k: 0, y: 0.95}\n",
+        encoding="utf-8",
+    )
+    client = make_client(rule_settings=settings)
+    life = full_life(c7=0.0, c8=0.9)
+    baseline = client.post("/recommend", json={"cutter_life": life}).json()["baseline"]
+    assert baseline["policy"] == "threshold(x=0, k=0, y=0.95)"
+    # y = 0.95 renews the cutter at 0.9 too; the repo's tuned rule would leave it.
+    assert baseline["replace"] == [7, 8]
+    assert 8 not in best_rule()(np.asarray(life)).replace
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("best: threshold\n", "no 'rules' mapping"),
+        ("best: oracle\nrules: {}\n", "best: 'oracle' is not one of"),
+        ("best: threshold\nrules:\n  threshold:\n    params: {y: 2}\n", "rules.threshold.params.y"),
+        ("best: [\n", "cannot read rule settings"),
+    ],
+)
+def test_a_bad_rule_settings_file_stops_the_start_with_its_reason(tmp_path, text, words):
+    from fastapi.testclient import TestClient
+
+    from app.core.config import Settings
+    from app.main import create_app
+
+    settings = tmp_path / "site_rules.yaml"
+    settings.write_text(text, encoding="utf-8")
+    app = create_app(
+        Settings(
+            models_dir=tmp_path / "models",
+            database_url=f"sqlite:///{tmp_path / 'db.sqlite'}",
+            rule_settings=settings,
+        )
+    )
+    with pytest.raises(ValueError, match=re.escape(words)), TestClient(app):
+        pass
+
+
+def test_a_missing_rule_settings_file_is_refused(tmp_path):
+    from tbmsim.policies import load_best_rule
+
+    with pytest.raises(ValueError, match="cannot read rule settings"):
+        load_best_rule(tmp_path / "nowhere.yaml")
