@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="held-out episodes (default 100)")
     evaluate.add_argument("--seed", type=non_negative_int, default=None,
                           help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
+    evaluate.add_argument("--rule-settings", type=Path, metavar="FILE",
+                          help="compare against a site's own tuned rules (tbmsim tune-rules "
+                          "--out FILE; default: the repo's, tuned for the default site)")
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
     evaluate.add_argument("--plot", type=Path, metavar="DIR",
                           help="write a Fig. 11-style episode plot into DIR")
@@ -204,7 +207,17 @@ def _run_evaluate(args: argparse.Namespace, argv: list[str]) -> int:
 
     checkpoint = resolve_model(args.model)
     seed = TEST_SEED_BASE if args.seed is None else args.seed
-    comparison = evaluate_checkpoint(checkpoint, episodes=args.episodes, seed=seed)
+    if args.rule_settings is not None:
+        from tbmsim.policies import load_best_rule
+        from trainer.training import TrainerError
+
+        try:
+            load_best_rule(args.rule_settings, checkpoint.site_config)
+        except ValueError as err:
+            raise TrainerError(f"--rule-settings: {err}") from None
+    comparison = evaluate_checkpoint(
+        checkpoint, episodes=args.episodes, seed=seed, rule_settings=args.rule_settings
+    )
     if args.json:
         print(json.dumps(comparison, indent=2))
     else:

@@ -21,7 +21,7 @@ from tbmsim.evaluation import (
     run_episode,
 )
 from tbmsim.evaluation import evaluate as evaluate_policy
-from tbmsim.policies import best_rule, rule_policies
+from tbmsim.policies import best_rule, load_best_rule, rule_policies
 
 __all__ = [
     "CheckpointPolicy",
@@ -73,16 +73,26 @@ def _row(result: EvaluationResult) -> dict[str, Any]:
 
 
 def evaluate_checkpoint(
-    checkpoint: Checkpoint, episodes: int = 100, seed: int = TEST_SEED_BASE
+    checkpoint: Checkpoint,
+    episodes: int = 100,
+    seed: int = TEST_SEED_BASE,
+    rule_settings: str | Path | None = None,
 ) -> dict[str, Any]:
-    """The agent and every rule on seeds ``seed .. seed+episodes-1`` plus the paired test."""
+    """The agent and every rule on seeds ``seed .. seed+episodes-1`` plus the paired test.
+
+    ``rule_settings``: a site's own tuned rule settings (``python -m tbmsim tune-rules --site
+    ... --out FILE``) to compare against; None: the repo's, tuned for the default site. A bad
+    file is a ValueError naming it."""
     site = checkpoint.site_config
+    if rule_settings is not None:
+        best = load_best_rule(rule_settings, site)
+    else:
+        best = best_rule(config=site)
     agent = evaluate_policy(CheckpointPolicy(checkpoint), site, episodes=episodes, seed=seed)
     rules = [
         evaluate_policy(rule, site, episodes=episodes, seed=seed)
-        for rule in rule_policies(config=site)
+        for rule in rule_policies(rule_settings, config=site)
     ]
-    best = best_rule(config=site)
     best_result = next((r for r in rules if r.policy == best.name), None)
     if best_result is None:
         best_result = evaluate_policy(best, site, episodes=episodes, seed=seed)
@@ -96,6 +106,7 @@ def evaluate_checkpoint(
         "model": _row(agent),
         "rules": [_row(r) for r in rules],
         "best_rule": best.name,
+        "rule_settings": str(rule_settings) if rule_settings is not None else None,
         "paired_difference": {
             "versus": best.name,
             "mean": paired["mean"],

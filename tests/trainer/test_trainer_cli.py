@@ -140,6 +140,32 @@ def test_evaluate_json_plot_and_manifest(td3_model, capsys, tmp_path):
     assert stored["seed"] == 7 and stored["command"][3] == "evaluate"
 
 
+def test_evaluate_against_a_sites_own_rule_settings(td3_model, capsys, tmp_path):
+    settings = tmp_path / "site_rules.yaml"
+    settings.write_text(
+        "best: threshold\nrules:\n  threshold:\n    params: {x: 0.0, k: 0, y: 0.8}\n",
+        encoding="utf-8",
+    )
+    args = ["evaluate", str(td3_model), "--episodes", "2", "--json", "--rule-settings",
+            str(settings)]
+    assert main(args) == 0
+    comparison = json.loads(capsys.readouterr().out)
+    assert comparison["best_rule"] == "threshold(x=0, k=0, y=0.8)"
+    assert comparison["paired_difference"]["versus"] == comparison["best_rule"]
+    assert comparison["rule_settings"] == str(settings)
+    threshold = next(r for r in comparison["rules"] if r["policy"].startswith("threshold("))
+    assert threshold["policy"] == "threshold(x=0, k=0, y=0.8)"
+
+
+def test_evaluate_refuses_a_bad_rule_settings_file_in_one_line(td3_model, capsys, tmp_path):
+    settings = tmp_path / "site_rules.yaml"
+    settings.write_text("best: oracle\nrules: {}\n", encoding="utf-8")
+    assert main(["evaluate", str(td3_model), "--rule-settings", str(settings)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "--rule-settings" in err and "'oracle' is not one of" in err
+
+
 def test_optimize_runs_two_trials_on_sqlite(small_site_file, tmp_path, capsys):
     storage = f"sqlite:///{tmp_path / 'optuna.db'}"
     output = tmp_path / "tuned.yaml"
