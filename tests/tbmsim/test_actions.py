@@ -15,6 +15,19 @@ from tbmsim.actions import (
 N = 5
 
 
+def sequential(state, targets):
+    """The rows applied one by one from the outermost cutter inwards, as SPEC.md words it."""
+    expected = np.asarray(state, dtype=np.float64).copy()
+    for i in range(len(targets) - 1, -1, -1):
+        j = targets[i]
+        if j == i:
+            expected[i] = 1.0
+        elif 0 <= j < i:
+            expected[j] = expected[i]
+            expected[i] = 1.0
+    return expected
+
+
 def action(rows: dict[int, tuple[int, float]], n=N, fill=-1.0):
     a = np.full((n, n), fill, dtype=np.float32)
     for i, (j, value) in rows.items():
@@ -117,30 +130,10 @@ def test_closed_form_matches_sequential_application_on_random_plans():
         state = rng.uniform(0, 1, n)
         targets = np.where(rng.random(n) < 0.6, rng.integers(0, n, n), -1)
         out = apply_targets(state, targets)
-        expected = state.copy()
-        for i in range(n - 1, -1, -1):
-            j = targets[i]
-            if j == i:
-                expected[i] = 1.0
-            elif 0 <= j < i:
-                expected[j] = expected[i]
-                expected[i] = 1.0
-        np.testing.assert_array_equal(out.state, expected)
+        np.testing.assert_array_equal(out.state, sequential(state, targets))
         assert out.replaced == [i for i in range(n) if targets[i] == i]
         assert out.moved_inward == [i for i in range(n) if 0 <= targets[i] < i]
         assert out.moved_wrong == [i for i in range(n) if targets[i] > i]
-
-
-def sequential(state, targets):
-    expected = np.asarray(state, dtype=np.float64).copy()
-    for i in range(len(targets) - 1, -1, -1):
-        j = targets[i]
-        if j == i:
-            expected[i] = 1.0
-        elif 0 <= j < i:
-            expected[j] = expected[i]
-            expected[i] = 1.0
-    return expected
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 31, 32, 33, 41, 64])
