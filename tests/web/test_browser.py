@@ -87,6 +87,11 @@ def test_recommend_modify_and_submit_feedback(page, live):
     assert page.inner_text("#reward-nothing") == f"{nothing:.3f}"
     assert page.inner_text("#reward-rule") == f"{rule:.3f}"
     assert page.inner_text("#q-value") == f"{q:.3f}"
+    # The manifest's held-out comparison next to the stroke's rewards (web_support.EVALUATION).
+    held_out = page.inner_text("#heldout")
+    assert "3 episodes of 1000 strokes: this model 901.25, rule-threshold 870.50" in held_out
+    assert "model minus rule +30.75 [20.50, 41.00]" in held_out
+    assert "scores more than this model" not in held_out
     assert _whatif_settled(page) == f"{reward:.3f}"
     assert page.is_disabled("#modified-btn")
 

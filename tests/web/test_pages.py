@@ -3,6 +3,7 @@ elsewhere, the history and models views showing what the service holds."""
 
 from __future__ import annotations
 
+import json
 import re
 import sqlite3
 from pathlib import Path
@@ -52,6 +53,15 @@ def test_advisor_page_lists_models_and_loads_its_modules(page_client):
     assert page_data is not None
     assert '"n_cutters": 41' in page_data.group(1)
     assert '"api_key_required": false' in page_data.group(1)
+    models = {m["id"]: m for m in json.loads(page_data.group(1))["models"]}
+    # The held-out comparison of each model, not its whole manifest.
+    assert "manifest" not in models["fixed"]
+    assert models["fixed"]["evaluation"] == {
+        "episodes": 3, "strokes_per_episode": 1000, "model_mean": 901.25,
+        "rule": "rule-threshold", "rule_mean": 870.5, "mean": 30.75,
+        "ci95_low": 20.5, "ci95_high": 41.0,
+    }
+    assert models["idle"]["evaluation"] is None
 
 
 def test_advisor_page_asks_for_the_key_when_the_service_has_one(make_page_client):

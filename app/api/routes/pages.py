@@ -69,6 +69,27 @@ def _model_rows(current: ModelSet) -> list[dict[str, Any]]:
     return rows
 
 
+def _held_out(evaluation: dict[str, Any] | None) -> dict[str, Any] | None:
+    """What the advisor page says of a model's held-out test: the model's and the best rule's
+    mean reward per episode and the paired difference (no per-seed lists)."""
+    if not evaluation or not evaluation.get("paired_difference") or not evaluation.get("model"):
+        return None
+    paired = evaluation["paired_difference"]
+    rule = next(
+        (r for r in evaluation.get("rules", []) if r.get("policy") == paired.get("versus")), None
+    )
+    return {
+        "episodes": evaluation.get("episodes"),
+        "strokes_per_episode": evaluation.get("strokes_per_episode"),
+        "model_mean": evaluation["model"].get("mean_reward"),
+        "rule": paired.get("versus"),
+        "rule_mean": None if rule is None else rule.get("mean_reward"),
+        "mean": paired.get("mean"),
+        "ci95_low": paired.get("ci95_low"),
+        "ci95_high": paired.get("ci95_high"),
+    }
+
+
 @router.get("/", response_class=HTMLResponse)
 def advisor_page(
     request: Request, registry: RegistryDep, database: DatabaseDep, settings: SettingsDep
@@ -77,7 +98,14 @@ def advisor_page(
     models = _model_rows(current)
     with database.reading() as session:
         machines = history.tbm_summaries(session)
-    page_models = [{k: v for k, v in m.items() if k != "manifest"} for m in models]
+    # The whole manifest stays off the page; its held-out comparison is shown next to the plan.
+    page_models = [
+        {
+            **{k: v for k, v in m.items() if k != "manifest"},
+            "evaluation": _held_out(m["manifest"].get("evaluation")),
+        }
+        for m in models
+    ]
     return TEMPLATES.TemplateResponse(
         request,
         "advisor.html",

@@ -267,10 +267,39 @@ function showRecommendation(rec, model, life, blocky) {
   $("advice-note").textContent = advisesRule
     ? "The service advises the rule-based plan here (the model's plan is unsafe or scores below it): see the warnings."
     : "";
+  showHeldOut(model);
   $("feedback-status").hidden = true;
   $("result").hidden = false;
   redraw();
   whatIf();
+}
+
+// One stroke's reward says little about a whole drive: what the model scored against the best
+// rule on held-out episodes (its manifest's evaluation) is shown next to it.
+function showHeldOut(model) {
+  const line = $("heldout");
+  const held = model.evaluation;
+  line.classList.remove("warn");
+  if (!held || typeof held.mean !== "number" || typeof held.model_mean !== "number") {
+    line.textContent =
+      "This model has no held-out evaluation in its manifest (python -m trainer evaluate --write-manifest).";
+    return;
+  }
+  const interval =
+    typeof held.ci95_low === "number" && typeof held.ci95_high === "number"
+      ? ` [${held.ci95_low.toFixed(2)}, ${held.ci95_high.toFixed(2)}]`
+      : "";
+  const signed = (held.mean >= 0 ? "+" : "") + held.mean.toFixed(2);
+  const rule = typeof held.rule_mean === "number" ? `, ${held.rule} ${held.rule_mean.toFixed(2)}` : "";
+  let text =
+    `Held-out test, ${held.episodes} episodes of ${held.strokes_per_episode} strokes: ` +
+    `this model ${held.model_mean.toFixed(2)}${rule} per episode; ` +
+    `model minus rule ${signed}${interval}.`;
+  if (typeof held.ci95_high === "number" && held.ci95_high < 0) {
+    text += " On those episodes the rule-based policy scores more than this model.";
+    line.classList.add("warn");
+  }
+  line.textContent = text;
 }
 
 async function recommend(ev) {
