@@ -25,6 +25,7 @@ from tbmsim.policies import UrgencyRule, _Rule, mean_wear_per_stroke
 # re-exported so the experiments keep one import.
 __all__ = ["mean_wear_per_stroke", "BundleRule", "HorizonRule", "UrgencyRule"]
 
+
 class HorizonRule(_Rule):
     """Enter when a cutter is at zero; renew it and every cutter that mean wear would wear out
     within ``horizon`` strokes."""

@@ -41,8 +41,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     checkpoint = load_checkpoint(args.checkpoint)
-    overrides = {k: v for k, v in (("bearing_check_mode", args.bearing_check_mode),
-                                   ("cutter_life", args.cutter_life)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("bearing_check_mode", args.bearing_check_mode),
+            ("cutter_life", args.cutter_life),
+        )
+        if v is not None
+    }
     config = checkpoint.site_config.with_overrides(**overrides)
     agent = evaluate(_CheckpointPolicy(checkpoint), config, args.episodes, TEST_SEED_BASE)
     rules = [ThresholdRule(), best_rule()]

@@ -40,10 +40,12 @@ def main(argv: list[str] | None = None) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for summary, curve in zip(summaries, curves, strict=True):
         label = f"seed {summary['seed']}"
-        axes[0].plot([p["wall_s"] / 60 for p in curve], [p["validation"] for p in curve], "o-",
-                     label=label)
-        axes[1].plot([p["steps"] for p in curve], [p["validation"] for p in curve], "o-",
-                     label=label)
+        axes[0].plot(
+            [p["wall_s"] / 60 for p in curve], [p["validation"] for p in curve], "o-", label=label
+        )
+        axes[1].plot(
+            [p["steps"] for p in curve], [p["validation"] for p in curve], "o-", label=label
+        )
     for ax in axes:
         for (name, value), style in zip(references.items(), ("--", ":"), strict=True):
             ax.axhline(value, color="k", linestyle=style, label=f"{name} {value:.1f}")

@@ -26,20 +26,32 @@ def main(argv: list[str] | None = None) -> None:
     runs = []
     for seed in args.seeds:
         out = args.runs_dir / f"seed-{seed}"
-        train.main(["--seed", str(seed), "--timesteps", str(args.timesteps), "--out", str(out),
-                    "--test-episodes", str(args.test_episodes), *args.train_args])
+        train.main(
+            [
+                "--seed",
+                str(seed),
+                "--timesteps",
+                str(args.timesteps),
+                "--out",
+                str(out),
+                "--test-episodes",
+                str(args.test_episodes),
+                *args.train_args,
+            ]
+        )
         summary = json.loads((out / "summary.json").read_text())
         test = summary["test"]
-        runs.append({
-            "seed": seed,
-            "wall_s": summary["wall_s"],
-            "agent_mean": test["agent"]["mean"],
-            "paired_vs_threshold": test["paired_agent_minus"]["threshold"],
-            "paired_vs_wear_forecast": test["paired_agent_minus"]["wear_forecast"],
-            "paired_vs_demonstrator": test["paired_agent_minus"]["demonstrator"],
-        })
-    best_repo_rule = max(("threshold", "wear_forecast"),
-                         key=lambda k: test[k]["mean"])
+        runs.append(
+            {
+                "seed": seed,
+                "wall_s": summary["wall_s"],
+                "agent_mean": test["agent"]["mean"],
+                "paired_vs_threshold": test["paired_agent_minus"]["threshold"],
+                "paired_vs_wear_forecast": test["paired_agent_minus"]["wear_forecast"],
+                "paired_vs_demonstrator": test["paired_agent_minus"]["demonstrator"],
+            }
+        )
+    best_repo_rule = max(("threshold", "wear_forecast"), key=lambda k: test[k]["mean"])
     report = {
         "timesteps": args.timesteps,
         "train_args": args.train_args,
@@ -47,9 +59,7 @@ def main(argv: list[str] | None = None) -> None:
         "best_repo_rule_mean": test[best_repo_rule]["mean"],
         "demonstrator_mean": test["demonstrator"]["mean"],
         "runs": runs,
-        "beat_best_repo_rule": sum(
-            r["agent_mean"] > test[best_repo_rule]["mean"] for r in runs
-        ),
+        "beat_best_repo_rule": sum(r["agent_mean"] > test[best_repo_rule]["mean"] for r in runs),
         "beat_best_repo_rule_significantly": sum(
             r[f"paired_vs_{best_repo_rule}"]["low"] > 0 for r in runs
         ),

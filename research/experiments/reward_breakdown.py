@@ -24,8 +24,17 @@ def breakdown(policy, config: SiteConfig, episodes: int) -> dict:
     n = config.n_cutters
     w = config.cutter_weights
     c_w = float(w.sum())
-    keys = ("reward", "entries", "entries_after_blocky", "delta", "span", "replacement",
-            "movement", "broken_cutter_strokes", "bearing_failure_strokes")
+    keys = (
+        "reward",
+        "entries",
+        "entries_after_blocky",
+        "delta",
+        "span",
+        "replacement",
+        "movement",
+        "broken_cutter_strokes",
+        "bearing_failure_strokes",
+    )
     total = dict.fromkeys(keys, 0.0)
     for seed in range(TRAIN_SEED_BASE, TRAIN_SEED_BASE + episodes):
         record = run_episode(policy, env, seed, keep_infos=True)
@@ -43,8 +52,10 @@ def breakdown(policy, config: SiteConfig, episodes: int) -> dict:
             total["movement"] += config.beta * float(w[info["moved"]].sum()) / c_w
             if stroke > 0 and record.infos[stroke - 1]["blocky_broken"]:
                 total["entries_after_blocky"] += 1
-    return {"policy": getattr(policy, "name", str(policy)),
-            **{k: v / episodes for k, v in total.items()}}
+    return {
+        "policy": getattr(policy, "name", str(policy)),
+        **{k: v / episodes for k, v in total.items()},
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -55,8 +66,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     config = SiteConfig()
     policies = [ThresholdRule(), WearForecastRule(), load_rule(config, args.rule_settings)]
-    report = {"training_seeds": [TRAIN_SEED_BASE, args.episodes],
-              "per_episode": [breakdown(p, config, args.episodes) for p in policies]}
+    report = {
+        "training_seeds": [TRAIN_SEED_BASE, args.episodes],
+        "per_episode": [breakdown(p, config, args.episodes) for p in policies],
+    }
     args.out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     print(json.dumps(report, indent=2))
 

@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cutter-life", type=float, default=None)
     parser.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
     parser.add_argument(
-        "--min-horizon", type=float, default=30.0,
+        "--min-horizon",
+        type=float,
+        default=30.0,
         help="lower end of the horizon search, in strokes (lower it for short cutter lives)",
     )
     parser.add_argument("--out", type=Path, default=Path("research/results/rules.json"))
@@ -89,9 +91,7 @@ def main(argv: list[str] | None = None) -> None:
         "tuning": best,
         "test_seed_base": TEST_SEED_BASE,
         "test": [_summary(r) for r in results],
-        "paired_vs_threshold": {
-            r.policy: paired_difference(r, results[0]) for r in results[1:]
-        },
+        "paired_vs_threshold": {r.policy: paired_difference(r, results[0]) for r in results[1:]},
         "wall_s": time.monotonic() - started,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
