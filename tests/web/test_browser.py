@@ -146,6 +146,26 @@ def test_recommend_modify_and_submit_feedback(page, live):
     assert (operator, comment) == ("Ana", "left 40 for the next stop")
 
 
+def test_held_out_line_says_when_the_rule_scores_more_or_nothing_is_known(page, live):
+    base, _ = live
+    _open(page, base)
+    page.fill("#cutter-life", ", ".join(str(v) for v in LIFE))
+    for model, expected, amber in (
+        ("lagging", "model minus rule -10.25 [-14.50, -6.00]. On those episodes the "
+         "rule-based policy scores more than this model.", True),
+        ("idle", "This model has no held-out evaluation in its manifest", False),
+    ):
+        page.select_option("#model", model)
+        page.click("#recommend-btn")
+        page.wait_for_function(
+            "(id) => document.querySelector('#rec-meta').textContent.startsWith(id + ' ')",
+            arg=model,
+        )
+        assert expected in page.inner_text("#heldout")
+        classes = page.get_attribute("#heldout", "class").split()
+        assert ("warn" in classes) is amber
+
+
 def test_latest_state_of_a_tbm_and_errors_in_words(page, live):
     base, database = live
     # What the machine itself sent, as in the field: straight to the API.

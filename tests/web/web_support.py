@@ -84,9 +84,18 @@ EVALUATION = {
     "command": ["python", "-m", "trainer", "evaluate"],
 }
 
+# A held-out test the best rule wins: the whole interval of model minus rule is below 0.
+EVALUATION_BELOW_RULE = {
+    **EVALUATION,
+    "model": {**EVALUATION["model"], "policy": "lagging (TD3)", "mean_reward": 860.25},
+    "paired_difference": {"versus": "rule-threshold", "mean": -10.25, "ci95_low": -14.5,
+                          "ci95_high": -6.0, "n": 3, "per_seed": [-10.0, -11.0, -9.75]},
+}
+
 
 def build_models(root: Path) -> Path:
-    """``fixed`` (the plan above, DEFAULT, with an evaluation) and ``idle`` (never acts)."""
+    """``fixed`` (the plan above, DEFAULT, with an evaluation), ``idle`` (never acts, not
+    evaluated) and ``lagging`` (never acts, evaluated below the rule)."""
     root.mkdir(parents=True, exist_ok=True)
     save_checkpoint(
         _fixed_plan_model(FIXED_TARGETS),
@@ -95,6 +104,12 @@ def build_models(root: Path) -> Path:
         evaluation=EVALUATION,
     )
     save_checkpoint(_fixed_plan_model({}), root / "idle", **_manifest_fields("idle"))
+    save_checkpoint(
+        _fixed_plan_model({}),
+        root / "lagging",
+        **_manifest_fields("lagging"),
+        evaluation=EVALUATION_BELOW_RULE,
+    )
     (root / "DEFAULT").write_text("fixed\n", encoding="utf-8")
     return root
 
