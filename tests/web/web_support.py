@@ -87,7 +87,8 @@ EVALUATION = {
 # A held-out test the best rule wins: the whole interval of model minus rule is below 0.
 EVALUATION_BELOW_RULE = {
     **EVALUATION,
-    "model": {**EVALUATION["model"], "policy": "lagging (TD3)", "mean_reward": 860.25},
+    "model": {**EVALUATION["model"], "policy": "lagging (TD3)", "mean_reward": 860.25,
+              "min_reward": 852.0},
     "paired_difference": {"versus": "rule-threshold", "mean": -10.25, "ci95_low": -14.5,
                           "ci95_high": -6.0, "n": 3, "per_seed": [-10.0, -11.0, -9.75]},
 }
