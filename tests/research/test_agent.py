@@ -28,8 +28,12 @@ torch.set_num_threads(1)
 def _toy_actor(n: int, hidden: int = 16) -> nn.Sequential:
     # The layout of an SB3 TD3 actor.mu: Linear, ReLU, Linear, ReLU, Linear, Tanh.
     return nn.Sequential(
-        nn.Linear(n, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-        nn.Linear(hidden, n * n), nn.Tanh(),
+        nn.Linear(n, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, n * n),
+        nn.Tanh(),
     )
 
 
@@ -52,8 +56,10 @@ def test_loss_over_chosen_columns_equals_the_full_loss_on_those_columns():
     every = threshold_loss(logits, targets, torch.arange(n * n))
     assert torch.allclose(full, every)
     some = torch.tensor([0, 5, 12, 15])
-    assert torch.allclose(threshold_loss(logits[:, some], targets, some),
-                          threshold_loss(logits[:, some], targets, some.expand(3, -1)))
+    assert torch.allclose(
+        threshold_loss(logits[:, some], targets, some),
+        threshold_loss(logits[:, some], targets, some.expand(3, -1)),
+    )
 
 
 def test_loss_is_lower_on_the_right_side_of_the_threshold():
@@ -87,8 +93,9 @@ def test_column_logits_match_the_full_forward_pass():
     actor = _toy_actor(n)
     obs = torch.rand(2, n)
     columns = torch.tensor([0, 3, 7, 15])
-    assert torch.allclose(column_logits(actor, obs, columns), actor[:-1](obs)[:, columns],
-                          atol=1e-6)
+    assert torch.allclose(
+        column_logits(actor, obs, columns), actor[:-1](obs)[:, columns], atol=1e-6
+    )
 
 
 def test_zero_detectors_fire_on_a_broken_cutter_only():
@@ -130,12 +137,29 @@ def test_cli_writes_a_servable_checkpoint_and_is_reproducible(tmp_path):
     from tbmsim.checkpoint import load_checkpoint
 
     settings = tmp_path / "rules.json"
-    settings.write_text(json.dumps(
-        {"tuning": {"params": {"horizon": 50.0, "urgency": 6.0, "span_bonus": 20.0}}}
-    ))
-    args = ["--seed", "3", "--timesteps", "2000", "--demo-episodes", "1", "--dagger-episodes",
-            "1", "--grad-steps", "20", "--batch-size", "64", "--val-episodes", "1",
-            "--net-arch", "16", "--rule-settings", str(settings)]
+    settings.write_text(
+        json.dumps({"tuning": {"params": {"horizon": 50.0, "urgency": 6.0, "span_bonus": 20.0}}})
+    )
+    args = [
+        "--seed",
+        "3",
+        "--timesteps",
+        "2000",
+        "--demo-episodes",
+        "1",
+        "--dagger-episodes",
+        "1",
+        "--grad-steps",
+        "20",
+        "--batch-size",
+        "64",
+        "--val-episodes",
+        "1",
+        "--net-arch",
+        "16",
+        "--rule-settings",
+        str(settings),
+    ]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     for name in ("model.zip", "curve.json", "summary.json", "checkpoint/policy.pt"):
