@@ -115,6 +115,12 @@ class Database:
         with self._single_read_engine.connect() as conn:
             yield conn
 
+    @property
+    def write_lock(self) -> AbstractContextManager[Any]:
+        """The lock every write transaction of this process holds on SQLite (a no-op on
+        PostgreSQL): code that writes past SQLAlchemy's Connection must hold it too."""
+        return self._write_lock
+
     @contextmanager
     def write_connection(self) -> Iterator[Connection]:
         """A Core connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite), committed

@@ -35,6 +35,7 @@ class RecommendationWriter:
     def __init__(self, database: Database, store_timeout_s: float = 30.0) -> None:
         self.database = database
         self.store_timeout_s = store_timeout_s
+        self._sqlite = _SqliteInsert(database) if database.backend == "sqlite" else None
         self._queue: queue.Queue[Any] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="recommendation-writer", daemon=True)
         self._accepting = True
@@ -72,6 +73,8 @@ class RecommendationWriter:
         self._accepting = False
         self._queue.put(_STOP)
         self._thread.join(timeout=60)
+        if self._sqlite is not None:
+            self._sqlite.close()
 
     def _run(self) -> None:
         stopping = False
@@ -106,8 +109,68 @@ class RecommendationWriter:
             done.set_result(None)
 
     def _insert(self, rows: list[dict[str, Any]]) -> None:
+        if self._sqlite is not None:
+            self._sqlite.insert(rows)
+            return
         # A Core insert (executemany) on a connection, not the ORM's bulk insert through a
         # session: a third less CPU per batch, and this thread holds the GIL that the event loop
         # needs while it runs Python. The rows' keys are the column names.
         with self.database.write_connection() as conn:
             conn.execute(_INSERT, rows)
+
+
+class _SqliteInsert:
+    """The batch insert on SQLite through the driver's own connection, with SQLAlchemy's
+    compiled statement and its type conversions (so the stored values are the ones a Core
+    insert writes, which a test checks), but without its per-execute machinery: a pooled
+    checkout, a BEGIN, the execute, the commit and the reset on return cost about 0.3 ms of CPU
+    per batch, four times the insert itself, and at one client that is one batch per request.
+    The connection is the writer thread's own, opened on first use and again after an error."""
+
+    def __init__(self, database: Database) -> None:
+        self.database = database
+        dialect = database.engine.dialect
+        columns = list(Recommendation.__table__.columns)
+        compiled = _INSERT.compile(dialect=dialect, column_keys=[c.name for c in columns])
+        self.sql = compiled.string
+        by_name = {c.name: c for c in columns}
+        self.columns = [
+            (name, by_name[name].type.dialect_impl(dialect).bind_processor(dialect))
+            for name in compiled.positiontup or []
+        ]
+        self._connection: Any = None
+
+    def insert(self, rows: list[dict[str, Any]]) -> None:
+        values = [
+            [row[name] if process is None else process(row[name]) for name, process in self.columns]
+            for row in rows
+        ]
+        with self.database.write_lock:
+            if self._connection is None:
+                self._connection = self.database.engine.raw_connection()
+            cursor = self._connection.cursor()
+            began = False
+            try:
+                # The engine's connections run in the driver's autocommit mode (session.py):
+                # the transaction is spelled out, IMMEDIATE as in every write of the service.
+                cursor.execute("BEGIN IMMEDIATE")
+                began = True
+                cursor.executemany(self.sql, values)
+                cursor.execute("COMMIT")
+            except BaseException:
+                try:
+                    if began:
+                        cursor.execute("ROLLBACK")
+                    cursor.close()
+                finally:
+                    self.close()
+                raise
+            cursor.close()
+
+    def close(self) -> None:
+        connection, self._connection = self._connection, None
+        if connection is not None:
+            try:
+                connection.close()
+            except Exception:  # noqa: BLE001 - a broken connection is dropped either way
+                log.warning("closing the writer's SQLite connection failed", exc_info=True)

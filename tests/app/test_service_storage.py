@@ -235,6 +235,47 @@ def _row(rec_id: str, **fields) -> dict:
     return {**values, **fields}
 
 
+def test_the_sqlite_writer_stores_exactly_what_a_core_insert_stores(tmp_path):
+    from datetime import UTC, datetime
+
+    from app.db.writer import _INSERT, RecommendationWriter
+
+    path = tmp_path / "writer.sqlite"
+    database = Database(f"sqlite:///{path}")
+    database.migrate()
+    writer = RecommendationWriter(database)
+    content = {
+        "created_at": datetime(2026, 12, 12, 8, 30, 15, 123456, tzinfo=UTC),
+        "tbm_id": "TBM-\u00e9", "stroke": 7, "cutter_life": [0.25, 1.0, 0.0, 1e-12],
+        "blocky_broken": [2], "replace": [2], "move": [{"from": 3, "to": 1}],
+        "estimated_reward": 0.1 + 0.2, "q_value": -1.5,
+        "baseline": {"policy": "urgency(horizon=50)", "replace": [2], "warnings": ["\u2192 x"]},
+        "warnings": ["a \"quoted\" warning"], "request": {"cutter_life": [0.25], "model": None},
+    }
+    try:
+        writer.store(_row("driver", **content))
+        with database.write_connection() as conn:
+            conn.execute(_INSERT, [_row("core", **content)])
+    finally:
+        writer.close()
+        database.dispose()
+    with sqlite3.connect(path) as raw:
+        raw.row_factory = sqlite3.Row
+        stored = {r["id"]: dict(r) for r in raw.execute("SELECT * FROM recommendations")}
+    assert {k: v for k, v in stored["driver"].items() if k != "id"} == {
+        k: v for k, v in stored["core"].items() if k != "id"
+    }
+    # Read back through the ORM, the row is what was sent.
+    reread = Database(f"sqlite:///{path}")
+    try:
+        with reread.reading() as session:
+            row = session.get(Recommendation, "driver")
+            assert row.created_at == content["created_at"]
+            assert row.move == [{"from": 3, "to": 1}] and row.q_value == -1.5
+    finally:
+        reread.dispose()
+
+
 def test_group_commit_stores_every_row_and_fails_only_the_bad_one(storage_url):
     from app.db.writer import RecommendationWriter, WriterStoppedError
 
