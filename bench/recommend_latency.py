@@ -1,13 +1,14 @@
 """Latency and throughput of ``POST /recommend`` through a real uvicorn, next to the bare policy.
 
     python bench/recommend_latency.py [--models-dir models] [--model ID] [--stand-in]
-        [--requests 2000] [--sqlite-synchronous FULL|NORMAL] [--database-dir DIR]
+        [--requests 2000] [--rounds 5] [--sqlite-synchronous FULL|NORMAL] [--database-dir DIR]
         [--out bench/results/recommend_latency.json]
 
 Starts ``uvicorn app.main:app`` on loopback with one worker and a fresh SQLite database (WAL,
 synchronous=FULL by default: every recommendation is committed durably before the answer;
 ``--sqlite-synchronous NORMAL`` measures the weaker setting, no fsync per commit), then sends
-``--requests`` recommendations from 1 and from 16 concurrent keep-alive connections. The client
+``--requests`` recommendations from 1 and from 16 concurrent keep-alive connections, taking turns
+``--rounds`` times; each figure is reported per round and as the median round. The client
 is a lean asyncio HTTP/1.1 loop in this process (it shares the 2 cores with the server; its own
 cost is in the numbers). In the same run it times the bare forward pass of the policy
 (``Checkpoint.predict`` under ``torch.inference_mode``), the whole advisor without HTTP or the
@@ -27,6 +28,7 @@ import json
 import os
 import platform
 import sqlite3
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -202,6 +204,23 @@ async def run_clients(port: int, bodies: list[bytes], clients: int) -> dict:
     }
 
 
+def median_round(runs: list[dict]) -> dict:
+    """One client count over its rounds: the median of each figure, and every round's."""
+    figures = ("p50_ms", "p90_ms", "p99_ms", "requests_per_s", "server_cpu_ms_per_request")
+    statuses: dict[str, int] = {}
+    for run in runs:
+        for status, count in run["statuses"].items():
+            statuses[status] = statuses.get(status, 0) + count
+    return {
+        "clients": runs[0]["clients"],
+        "rounds": len(runs),
+        "requests": sum(r["requests"] for r in runs),
+        "statuses": statuses,
+        **{name: float(statistics.median(r[name] for r in runs)) for name in figures},
+        "per_round": [{name: r[name] for name in figures} for r in runs],
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models-dir", type=Path, default=ROOT / "models")
@@ -209,6 +228,14 @@ def main() -> int:
     parser.add_argument("--stand-in", action="store_true",
                         help="serve an untrained cpu-td3-sized checkpoint if none is found")
     parser.add_argument("--requests", type=int, default=2000, help="requests per scenario")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=5,
+        help="1 and 16 clients take turns this many times on one server; the JSON keeps every "
+        "round and judges the targets on the median round (the cores are shared: one round can "
+        "fall on a slow moment)",
+    )
     parser.add_argument(
         "--database-dir",
         type=Path,
@@ -264,25 +291,32 @@ def main() -> int:
         probe = [healthz_bytes(port)] * min(args.requests, 1000)
         asyncio.run(run_clients(port, probe[:100], 1))
         floor = asyncio.run(run_clients(port, probe, 1))
-        scenarios = []
+        rounds: dict[int, list[dict]] = {1: [], 16: []}
         sent = 0
-        for clients in (1, 16):
-            bodies = [
-                request_bytes(
-                    port,
-                    {"cutter_life": lives[i % len(lives)], "tbm_id": f"TBM-{i % 16}", "stroke": i},
+        for round_index in range(args.rounds):
+            for clients in rounds:
+                bodies = [
+                    request_bytes(
+                        port,
+                        {
+                            "cutter_life": lives[i % len(lives)],
+                            "tbm_id": f"TBM-{i % 16}",
+                            "stroke": round_index * args.requests + i,
+                        },
+                    )
+                    for i in range(args.requests)
+                ]
+                asyncio.run(run_clients(port, bodies[:200], clients))  # warm-up
+                cpu_before = cpu_seconds(server.pid)
+                scenario = asyncio.run(run_clients(port, bodies, clients))
+                # CPU the server spent per request: what the load on the shared cores cannot
+                # hide.
+                scenario["server_cpu_ms_per_request"] = (
+                    (cpu_seconds(server.pid) - cpu_before) * 1000 / scenario["requests"]
                 )
-                for i in range(args.requests)
-            ]
-            asyncio.run(run_clients(port, bodies[:200], clients))  # warm-up
-            cpu_before = cpu_seconds(server.pid)
-            scenario = asyncio.run(run_clients(port, bodies, clients))
-            # CPU the server spent per request: what the load on the shared cores cannot hide.
-            scenario["server_cpu_ms_per_request"] = (
-                (cpu_seconds(server.pid) - cpu_before) * 1000 / scenario["requests"]
-            )
-            scenarios.append(scenario)
-            sent += 200 + args.requests
+                rounds[clients].append(scenario)
+                sent += 200 + args.requests
+        scenarios = [median_round(runs) for runs in rounds.values()]
     finally:
         server.terminate()
         try:
@@ -347,10 +381,12 @@ def main() -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     for s in scenarios:
+        by_round = ", ".join(format(r["p50_ms"], ".2f") for r in s["per_round"])
         print(
-            f"{s['clients']:>2} clients: p50 {s['p50_ms']:.2f} ms, p99 {s['p99_ms']:.2f} ms, "
-            f"{s['requests_per_s']:.0f} req/s, server CPU {s['server_cpu_ms_per_request']:.2f} "
-            f"ms/request, statuses {s['statuses']}"
+            f"{s['clients']:>2} clients, median of {s['rounds']} rounds: p50 {s['p50_ms']:.2f} ms, "
+            f"p99 {s['p99_ms']:.2f} ms, {s['requests_per_s']:.0f} req/s, server CPU "
+            f"{s['server_cpu_ms_per_request']:.2f} ms/request, statuses {s['statuses']}; p50 by "
+            f"round {by_round} ms"
         )
     print(
         f"fsync in {database.parent}: p50 {fsync_ms:.2f} ms; bare SQLite commit p50 "
