@@ -1,8 +1,8 @@
 """What the service test folders share: an environment that only holds the spaces (for building
 SB3 agents whose weights are set by hand), dropping the service's tables between database tests,
 and the loopback-server helpers of ``bench/serving.py`` (one definition for benchmarks and
-tests). Used by tests/app and tests/web; tests/reliability keeps its own copies for now (see
-its support module). Named so that no test folder's own module shadows it."""
+tests). Used by tests/app, tests/web and tests/reliability. Named so that no test folder's own
+module shadows it."""
 
 from __future__ import annotations
 
@@ -17,9 +17,9 @@ if str(_BENCH) not in sys.path:
     # Appended, not prepended: the scripts in bench/ must not shadow installed modules.
     sys.path.append(str(_BENCH))
 
-from serving import free_port  # noqa: E402
+from serving import free_port, stop, vm_rss_kib, wait_ready  # noqa: E402
 
-__all__ = ["SpacesOnly", "drop_service_tables", "free_port"]
+__all__ = ["SpacesOnly", "drop_service_tables", "free_port", "stop", "vm_rss_kib", "wait_ready"]
 
 SERVICE_TABLES = ("feedback", "recommendations", "alembic_version")
 

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 from fastapi.testclient import TestClient
-from reliability_support import build_models, drop_tables
+from reliability_support import build_models
+from service_fixtures import drop_service_tables
 
 from app.core.config import Settings
 from app.main import create_app
@@ -44,9 +45,9 @@ def backend_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]
         yield f"sqlite:///{tmp_path / 'service.sqlite'}"
         return
     url = postgres_url_or_skip()
-    drop_tables(url)
+    drop_service_tables(url)
     yield url
-    drop_tables(url)
+    drop_service_tables(url)
 
 
 class LogCapture(logging.Handler):

@@ -1,23 +1,19 @@
 """Helpers of the reliability tests: tiny checkpoints, a real uvicorn on loopback, table
-snapshots. Named ``reliability_support`` (not ``support``) because test folders without
-``__init__.py`` share one module namespace."""
+snapshots (the loopback helpers are bench/serving.py's, through tests/service_fixtures.py).
+Named ``reliability_support`` (not ``support``) because test folders without ``__init__.py``
+share one module namespace."""
 
 from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
-import numpy as np
 import torch
+from service_fixtures import SpacesOnly
 from sqlalchemy import create_engine, inspect, text
 
 from tbmsim.checkpoint import save_checkpoint
@@ -33,24 +29,12 @@ API_KEY = "rel-Key-7f3a9c1e-do-not-log"
 TABLES = ("recommendations", "feedback")
 
 
-class _Spaces(gym.Env):
-    def __init__(self, n: int) -> None:
-        self.observation_space = gym.spaces.Box(0.0, 1.0, (n,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (n * n,), dtype=np.float32)
-
-    def reset(self, *, seed=None, options=None):  # pragma: no cover - never stepped
-        return np.ones(self.observation_space.shape, dtype=np.float32), {}
-
-    def step(self, action):  # pragma: no cover - never stepped
-        raise NotImplementedError
-
-
 def save_fixed_model(folder: Path, model_id: str, site: SiteConfig, replace: int | None) -> None:
     """A TD3 checkpoint whose actor ignores the state and replaces one cutter (or idles)."""
     from stable_baselines3 import TD3
 
     n = site.n_cutters
-    model = TD3("MlpPolicy", _Spaces(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
+    model = TD3("MlpPolicy", SpacesOnly(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
     last = model.policy.actor.mu[-2]
     with torch.no_grad():
         last.weight.zero_()
@@ -79,10 +63,6 @@ def build_models(root: Path) -> Path:
     return root
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def start_server(
@@ -118,42 +98,10 @@ def start_server(
         log.close()
 
 
-def wait_ready(port: int, server: subprocess.Popen, timeout: float = 90.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise RuntimeError(f"uvicorn on port {port} exited with {server.returncode}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=2) as reply:
-                if reply.status == 200:
-                    return
-        except OSError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"uvicorn on port {port} was not ready within {timeout} s")
 
 
-def stop(process: subprocess.Popen, grace: float = 20.0) -> None:
-    """SIGTERM (uvicorn drains and commits), SIGKILL if it does not exit in time."""
-    if process.poll() is not None:
-        return
-    process.send_signal(signal.SIGTERM)
-    try:
-        process.wait(timeout=grace)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait(timeout=10)
 
 
-def vm_rss_kib(pid: int) -> int | None:
-    """Resident set size from /proc (psutil is not installed)."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
 
 
 def snapshot(database_url: str) -> dict[str, list[tuple[Any, ...]]]:
@@ -177,13 +125,3 @@ def snapshot(database_url: str) -> dict[str, list[tuple[Any, ...]]]:
 def _plain(value: Any) -> Any:
     # JSON columns come back as text on SQLite and as objects on PostgreSQL.
     return json.dumps(value, sort_keys=True) if isinstance(value, dict | list) else value
-
-
-def drop_tables(database_url: str) -> None:
-    engine = create_engine(database_url)
-    try:
-        with engine.begin() as conn:
-            for table in ("feedback", "recommendations", "alembic_version"):
-                conn.execute(text(f"DROP TABLE IF EXISTS {table} CASCADE"))
-    finally:
-        engine.dispose()

@@ -24,12 +24,10 @@ from reliability_support import (
     DEFAULT_N,
     SMALL_ID,
     SMALL_N,
-    free_port,
     snapshot,
     start_server,
-    stop,
-    wait_ready,
 )
+from service_fixtures import free_port, stop, wait_ready
 
 KEYED_WRITES = {("POST", "/feedback"), ("POST", "/models/reload")}
 OPEN_POSTS = {("POST", "/recommend"), ("POST", "/evaluate")}

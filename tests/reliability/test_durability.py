@@ -19,13 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from reliability_support import (
-    DEFAULT_N,
-    free_port,
-    start_server,
-    stop,
-    wait_ready,
-)
+from reliability_support import DEFAULT_N, start_server
+from service_fixtures import free_port, stop, wait_ready
 from sqlalchemy import create_engine, text
 
 WRITER = Path(__file__).with_name("feedback_writer.py")
