@@ -39,6 +39,8 @@ from serving import (  # noqa: E402
     make_stand_in,
     percentiles,
     pick_model,
+    post_bytes,
+    read_response,
     states,
     stop,
     vm_rss_kib,
@@ -49,26 +51,6 @@ REQUEST_TIMEOUT_S = 10.0
 DECISIONS = ("accepted", "rejected", "accepted", "accepted")
 # Allocator and cache noise: a level is "no growth" when RSS rose by less than this.
 RSS_TOLERANCE_PCT = 5.0
-
-
-def post_bytes(port: int, path: str, body: dict) -> bytes:
-    payload = json.dumps(body).encode()
-    head = (
-        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-        f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
-    )
-    return head.encode() + payload
-
-
-async def read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
-    head = await reader.readuntil(b"\r\n\r\n")
-    lines = head.decode("latin-1").split("\r\n")
-    status = int(lines[0].split()[1])
-    length = next(
-        (int(h.split(":", 1)[1]) for h in lines[1:] if h.lower().startswith("content-length")),
-        0,
-    )
-    return status, await reader.readexactly(length)
 
 
 class Level:

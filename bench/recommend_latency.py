@@ -48,6 +48,8 @@ from serving import (  # noqa: E402
     make_stand_in,
     percentiles,
     pick_model,
+    post_bytes,
+    read_response,
     states,
     wait_ready,
 )
@@ -153,26 +155,6 @@ def healthz_bytes(port: int) -> bytes:
     return f"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode()
 
 
-def request_bytes(port: int, body: dict) -> bytes:
-    payload = json.dumps(body).encode()
-    head = (
-        f"POST /recommend HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
-        f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
-    )
-    return head.encode() + payload
-
-
-async def read_response(reader: asyncio.StreamReader) -> int:
-    head = await reader.readuntil(b"\r\n\r\n")
-    lines = head.decode("latin-1").split("\r\n")
-    status = int(lines[0].split()[1])
-    length = next(
-        int(h.split(":", 1)[1]) for h in lines[1:] if h.lower().startswith("content-length")
-    )
-    await reader.readexactly(length)
-    return status
-
-
 async def run_clients(port: int, bodies: list[bytes], clients: int) -> dict:
     queue = list(range(len(bodies)))
     latencies: list[float] = []
@@ -185,7 +167,7 @@ async def run_clients(port: int, bodies: list[bytes], clients: int) -> dict:
                 i = queue.pop()
                 start = time.perf_counter()
                 writer.write(bodies[i])
-                status = await read_response(reader)
+                status, _ = await read_response(reader)
                 latencies.append(time.perf_counter() - start)
                 statuses[status] = statuses.get(status, 0) + 1
         finally:
@@ -296,8 +278,9 @@ def main() -> int:
         for round_index in range(args.rounds):
             for clients in rounds:
                 bodies = [
-                    request_bytes(
+                    post_bytes(
                         port,
+                        "/recommend",
                         {
                             "cutter_life": lives[i % len(lives)],
                             "tbm_id": f"TBM-{i % 16}",

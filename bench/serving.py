@@ -8,6 +8,8 @@ through ``tests/service_fixtures.py``.
 
 from __future__ import annotations
 
+import asyncio
+import json
 import os
 import signal
 import socket
@@ -24,6 +26,8 @@ from tbmsim.config import SiteConfig
 
 __all__ = [
     "cpu_seconds",
+    "post_bytes",
+    "read_response",
     "free_port",
     "make_stand_in",
     "percentiles",
@@ -144,3 +148,26 @@ def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def post_bytes(port: int, path: str, body: dict) -> bytes:
+    """One HTTP/1.1 POST of a JSON body, as bytes ready to write on a keep-alive connection."""
+    payload = json.dumps(body).encode()
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+        f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
+    )
+    return head.encode() + payload
+
+
+async def read_response(reader: asyncio.StreamReader) -> tuple[int, bytes]:
+    """Status and body of one HTTP/1.1 response (the service always sends Content-Length)."""
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split()[1])
+    length = next(
+        (int(h.split(":", 1)[1]) for h in lines[1:] if h.lower().startswith("content-length")),
+        0,
+    )
+    return status, await reader.readexactly(length)
+
