@@ -10,6 +10,7 @@ inwards, each on the state as already changed.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -153,6 +154,13 @@ class PlanOutcome:
 
 def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
     """Per-cutter targets from the flat ``n*n`` action vector; never fails."""
+    targets, reaches = _row_argmax(action, n_cutters)
+    targets[~reaches] = LEAVE
+    return targets
+
+
+def _row_argmax(action: np.ndarray, n_cutters: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's argmax and whether its value reaches the threshold (SPEC.md "Actions")."""
     flat = np.asarray(action)
     if flat.dtype.kind != "f":
         flat = flat.astype(np.float64)
@@ -162,8 +170,7 @@ def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
     # malformed agent output leaves the cutter alone. Compared in the action's own precision, so
     # a float32 0.9 counts as reaching 0.9.
     reaches = flat[targets + _row_starts(n_cutters)] >= flat.dtype.type(ACT_THRESHOLD)
-    targets[~reaches] = LEAVE
-    return targets
+    return targets, reaches
 
 
 def decode(action: np.ndarray, n_cutters: int | None = None) -> Plan:
@@ -216,13 +223,8 @@ def decode_and_apply(
 ) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
     """``apply_targets_fast(state, decode_targets(action, n))`` in one pass, for the
     environment's step: the decoding's intermediate arrays feed the application directly."""
-    flat = np.asarray(action)
-    if flat.dtype.kind != "f":
-        flat = flat.astype(np.float64)
-    n = state.shape[0]
-    targets = flat.reshape(n, n).argmax(axis=1)
-    # Same rule as decode_targets: a NaN row's argmax is the NaN, which never reaches 0.9.
-    acted = (flat[targets + _row_starts(n)] >= flat.dtype.type(ACT_THRESHOLD)).nonzero()[0]
+    targets, reaches = _row_argmax(action, state.shape[0])
+    acted = reaches.nonzero()[0]
     return _apply_acted(state, acted, targets[acted])
 
 
@@ -261,36 +263,17 @@ def _apply_acted(
     return new_state, replaced.tolist(), sources_list, destinations_list, wrong
 
 
-_UNWRITTEN: dict[int, np.ndarray] = {}
-
-
+@functools.cache
 def _unwritten_pointers(n: int) -> np.ndarray:
-    pointers = _UNWRITTEN.get(n)
-    if pointers is None:
-        pointers = _UNWRITTEN[n] = np.concatenate([np.arange(n), np.arange(n)]) + n
-        pointers.flags.writeable = False
+    pointers = np.concatenate([np.arange(n), np.arange(n)]) + n
+    pointers.flags.writeable = False
     return pointers
 
 
-_INDEX: dict[int, np.ndarray] = {}
-
-
-def _index(n: int) -> np.ndarray:
-    index = _INDEX.get(n)
-    if index is None:
-        index = _INDEX[n] = np.arange(n)
-        index.flags.writeable = False
-    return index
-
-
-_ROW_STARTS: dict[int, np.ndarray] = {}
-
-
+@functools.cache
 def _row_starts(n: int) -> np.ndarray:
-    starts = _ROW_STARTS.get(n)
-    if starts is None:
-        starts = _ROW_STARTS[n] = np.arange(n) * n
-        starts.flags.writeable = False
+    starts = np.arange(n) * n
+    starts.flags.writeable = False
     return starts
 
 
