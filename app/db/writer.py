@@ -43,11 +43,7 @@ class RecommendationWriter:
 
     def store(self, row: dict[str, Any]) -> None:
         """Insert one recommendation; return once it is committed (raise if it was not)."""
-        if not self._accepting:
-            raise WriterStoppedError("the service is shutting down")
-        done: Future[None] = Future()
-        self._queue.put((row, done))
-        done.result(timeout=self.store_timeout_s)
+        self.submit(row).result(timeout=self.store_timeout_s)
 
     def submit(self, row: dict[str, Any]) -> Future[None]:
         """Hand one recommendation to the writer; the future is done once it is committed.
@@ -63,10 +59,6 @@ class RecommendationWriter:
         if it failed): each handoff between threads costs a scheduler wake-up, several
         milliseconds on busy shared cores."""
         await asyncio.wait_for(asyncio.wrap_future(done), timeout=self.store_timeout_s)
-
-    async def store_async(self, row: dict[str, Any]) -> None:
-        """:meth:`store` from the event loop."""
-        await self.committed(self.submit(row))
 
     def close(self) -> None:
         """Commit what is queued, then stop the thread."""

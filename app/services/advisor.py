@@ -99,10 +99,15 @@ class Advisor:
         """``rule_settings``: a site's own tuned rule settings (a bad file is a ValueError);
         None: the repo's."""
         self._rule_settings = rule_settings
-        self._rule = best_rule() if rule_settings is None else load_best_rule(rule_settings)
+        self._rule = self._build_rule(None)
         # Rules that read site facts (the urgency rule's mean wear) are built once per site.
         self._rules_by_site: dict[str, Any] = {SiteConfig().model_dump_json(): self._rule}
         self._rules_by_config: dict[int, tuple[SiteConfig, Any]] = {}
+
+    def _build_rule(self, config: SiteConfig | None) -> Any:
+        if self._rule_settings is None:
+            return best_rule(config=config)
+        return load_best_rule(self._rule_settings, config)
 
     @property
     def rule_name(self) -> str:
@@ -123,11 +128,7 @@ class Advisor:
         key = config.model_dump_json()
         rule = self._rules_by_site.get(key)
         if rule is None:
-            rule = self._rules_by_site[key] = (
-                best_rule(config=config)
-                if self._rule_settings is None
-                else load_best_rule(self._rule_settings, config)
-            )
+            rule = self._rules_by_site[key] = self._build_rule(config)
         if len(self._rules_by_config) < 64:
             # The config is held here, so its id cannot be reused by another object.
             self._rules_by_config[id(config)] = (config, rule)
