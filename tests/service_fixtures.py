@@ -1,13 +1,16 @@
 """What the service test folders share: an environment that only holds the spaces (for building
 SB3 agents whose weights are set by hand), dropping the service's tables between database tests,
-and the loopback-server helpers of ``bench/serving.py`` (one definition for benchmarks and
-tests). Used by tests/app, tests/web and tests/reliability. Named so that no test folder's own
-module shadows it."""
+apps started in-process for a test (``app_clients``), and the loopback-server helpers of
+``bench/serving.py`` (one definition for benchmarks and tests). Used by tests/app, tests/web and
+tests/reliability. Named so that no test folder's own module shadows it."""
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -19,7 +22,15 @@ if str(_BENCH) not in sys.path:
 
 from serving import free_port, stop, vm_rss_kib, wait_ready  # noqa: E402
 
-__all__ = ["SpacesOnly", "drop_service_tables", "free_port", "stop", "vm_rss_kib", "wait_ready"]
+__all__ = [
+    "SpacesOnly",
+    "app_clients",
+    "drop_service_tables",
+    "free_port",
+    "stop",
+    "vm_rss_kib",
+    "wait_ready",
+]
 
 SERVICE_TABLES = ("feedback", "recommendations", "alembic_version")
 
@@ -49,3 +60,29 @@ def drop_service_tables(url: str) -> None:
                 conn.execute(text(f"DROP TABLE IF EXISTS {table} CASCADE"))
     finally:
         engine.dispose()
+
+
+@contextmanager
+def app_clients(models_dir: Path, database_url: str) -> Iterator[Callable[..., Any]]:
+    """``start(**settings overrides)`` builds an app in this process and runs its lifespan
+    (a ``TestClient``); every app started is shut down on leaving the block."""
+    from fastapi.testclient import TestClient
+
+    from app.core.config import Settings
+    from app.main import create_app
+
+    clients: list[TestClient] = []
+
+    def start(**overrides: object) -> TestClient:
+        values = {"models_dir": models_dir, "database_url": database_url, **overrides}
+        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    try:
+        yield start
+    finally:
+        for client in reversed(clients):
+            client.__exit__(None, None, None)
+

@@ -20,11 +20,9 @@ import pytest
 import torch
 from app_support import DEFAULT_N, SMALL_N, SMALL_SITE
 from fastapi.testclient import TestClient
-from service_fixtures import SpacesOnly, drop_service_tables
+from service_fixtures import SpacesOnly, app_clients, drop_service_tables
 from stable_baselines3 import TD3
 
-from app.core.config import Settings
-from app.main import create_app
 from tbmsim.checkpoint import save_checkpoint
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
@@ -126,18 +124,8 @@ def make_client(
     models_dir: Path, database_url: str
 ) -> Iterator[Callable[..., TestClient]]:
     """Start an app (lifespan run) with settings overrides; all are shut down after the test."""
-    clients: list[TestClient] = []
-
-    def start(**overrides) -> TestClient:
-        values = {"models_dir": models_dir, "database_url": database_url, **overrides}
-        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield start
-    for client in reversed(clients):
-        client.__exit__(None, None, None)
+    with app_clients(models_dir, database_url) as start:
+        yield start
 
 
 @pytest.fixture

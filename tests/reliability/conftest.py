@@ -18,10 +18,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 from reliability_support import build_models
-from service_fixtures import drop_service_tables
-
-from app.core.config import Settings
-from app.main import create_app
+from service_fixtures import app_clients, drop_service_tables
 
 torch.set_num_threads(1)
 
@@ -85,24 +82,8 @@ def log_capture() -> Iterator[LogCapture]:
 @pytest.fixture
 def make_app(rel_models: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
     """Start an app in this process (lifespan run); all are shut down after the test."""
-    clients: list[TestClient] = []
-
-    def start(**overrides: object) -> TestClient:
-        values = {
-            "models_dir": rel_models,
-            "database_url": f"sqlite:///{tmp_path / 'app.sqlite'}",
-            **overrides,
-        }
-        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    try:
+    with app_clients(rel_models, f"sqlite:///{tmp_path / 'app.sqlite'}") as start:
         yield start
-    finally:
-        for client in reversed(clients):
-            client.__exit__(None, None, None)
 
 
 @pytest.fixture

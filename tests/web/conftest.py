@@ -11,10 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 from fastapi.testclient import TestClient
+from service_fixtures import app_clients
 from web_support import CHROMIUM, CHROMIUM_ARGS, build_models
-
-from app.core.config import Settings
-from app.main import create_app
 
 torch.set_num_threads(1)
 
@@ -26,22 +24,8 @@ def web_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture
 def make_page_client(web_models: Path, tmp_path: Path) -> Iterator:
-    clients: list[TestClient] = []
-
-    def start(**overrides) -> TestClient:
-        values = {
-            "models_dir": web_models,
-            "database_url": f"sqlite:///{tmp_path / 'web.sqlite'}",
-            **overrides,
-        }
-        client = TestClient(create_app(Settings(**values)), raise_server_exceptions=False)
-        client.__enter__()
-        clients.append(client)
-        return client
-
-    yield start
-    for client in reversed(clients):
-        client.__exit__(None, None, None)
+    with app_clients(web_models, f"sqlite:///{tmp_path / 'web.sqlite'}") as start:
+        yield start
 
 
 @pytest.fixture
