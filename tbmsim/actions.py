@@ -14,6 +14,7 @@ import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 __all__ = [
@@ -28,6 +29,7 @@ __all__ = [
     "decode",
     "decode_targets",
     "encode",
+    "warm_up_kernels",
 ]
 
 ACT_THRESHOLD = 0.9
@@ -161,16 +163,22 @@ def decode_targets(action: np.ndarray, n_cutters: int) -> np.ndarray:
 
 def _row_argmax(action: np.ndarray, n_cutters: int) -> tuple[np.ndarray, np.ndarray]:
     """Each row's argmax and whether its value reaches the threshold (SPEC.md "Actions")."""
-    flat = np.asarray(action)
-    if flat.dtype.kind != "f":
-        flat = flat.astype(np.float64)
-    flat = flat.reshape(-1)
+    flat = _float_action(action)
     targets = flat.reshape(n_cutters, n_cutters).argmax(axis=1)
     # A row holding NaN has its argmax on the NaN, which never reaches the threshold: a
     # malformed agent output leaves the cutter alone. Compared in the action's own precision, so
     # a float32 0.9 counts as reaching 0.9.
     reaches = flat[targets + _row_starts(n_cutters)] >= flat.dtype.type(ACT_THRESHOLD)
     return targets, reaches
+
+
+def _float_action(action: np.ndarray) -> np.ndarray:
+    """The action as a flat float32 or float64 array (its own precision when it is one of
+    those, so that a float32 0.9 counts as reaching 0.9; anything else as float64)."""
+    flat = np.asarray(action).reshape(-1)
+    if flat.dtype != np.float32 and flat.dtype != np.float64:
+        flat = flat.astype(np.float64)
+    return flat
 
 
 def decode(action: np.ndarray, n_cutters: int | None = None) -> Plan:
@@ -192,18 +200,8 @@ def encode(plan: Plan, n_cutters: int) -> np.ndarray:
 
 
 def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
-    """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``.
-
-    Applying the rows one by one from the outside in is equivalent to this closed form: a
-    position's final life is 1 if it was replaced or moved away; otherwise it holds what the last
-    mover onto it brought, i.e. the mover with the smallest index among those targeting it (rows
-    run outside-in), and what a mover brings is, recursively, its own position's value. Following
-    those "who wrote me" pointers to a position nobody wrote gives the life that ends up there;
-    pointer jumping resolves every chain in log2(n) numpy steps instead of a loop over rows.
-    """
-    new_state, replaced, sources, _, wrong = apply_targets_fast(
-        np.asarray(state, dtype=np.float64), targets
-    )
+    """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``."""
+    new_state, replaced, sources, _, wrong = apply_targets_fast(state, targets)
     return PlanOutcome(new_state, replaced, sources, wrong)
 
 
@@ -211,63 +209,139 @@ def apply_targets_fast(
     original: np.ndarray, targets: np.ndarray
 ) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
     """:func:`apply_targets` without the result object: ``(state after, replaced, inward-moved
-    sources, their targets, wrongly moved sources)``."""
-    targets = np.asarray(targets, dtype=np.intp)
-    # ndarray.nonzero() rather than np.flatnonzero: the wrapper costs more than the work here.
-    acted = (targets != LEAVE).nonzero()[0]
-    return _apply_acted(original, acted, targets[acted])
+    sources, their targets, wrongly moved sources)``, each list ascending."""
+    original = np.ascontiguousarray(original, dtype=np.float64)
+    targets = np.ascontiguousarray(targets, dtype=np.int64)
+    n = original.shape[0]
+    if targets.shape != (n,):
+        raise ValueError(f"targets: expected {n} values, one per cutter, got {targets.shape}")
+    after = np.empty(n)
+    record = np.empty(5 * n, dtype=np.int64)
+    counts = _apply_targets_kernel(targets, original, after, record)
+    return (after, *_record_lists(record, n, counts)[:4])
 
 
 def decode_and_apply(
     action: np.ndarray, state: np.ndarray
-) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
-    """``apply_targets_fast(state, decode_targets(action, n))`` in one pass, for the
-    environment's step: the decoding's intermediate arrays feed the application directly."""
-    targets, reaches = _row_argmax(action, state.shape[0])
-    acted = reaches.nonzero()[0]
-    return _apply_acted(state, acted, targets[acted])
+) -> tuple[np.ndarray, list[int], list[int], list[int], list[int], list[int]]:
+    """``apply_targets_fast(state, decode_targets(action, n))`` in one compiled pass, for the
+    environment's step: no intermediate targets array, no Python loop over the rows. Returns
+    the same five values and, sixth, the sources of all moves (inward and wrong, ascending)."""
+    flat = np.ascontiguousarray(_float_action(action))
+    n = state.shape[0]
+    if flat.shape[0] != n * n:
+        raise ValueError(f"action: expected {n * n} values, got {flat.shape[0]}")
+    after = np.empty(n)
+    record = np.empty(5 * n, dtype=np.int64)
+    counts = _decode_apply_kernel(
+        flat, flat.dtype.type(ACT_THRESHOLD), np.ascontiguousarray(state, dtype=np.float64),
+        after, record,
+    )
+    return (after, *_record_lists(record, n, counts))
 
 
-def _apply_acted(
-    original: np.ndarray, acted: np.ndarray, acted_targets: np.ndarray
-) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
-    """The closed form of :func:`apply_targets` for the acted-on cutters ``acted`` (ascending)
-    and their targets."""
-    if not acted.size:
-        return original.copy(), [], [], [], []
-    n = original.shape[0]
-    inward = acted_targets < acted
-    sources = acted[inward]
-    replaced = acted[acted_targets == acted]
-    wrong = acted[acted_targets > acted].tolist()
-    if sources.size:
-        destinations = acted_targets[inward]
-        # pointer[j] < n: the cutter that last wrote position j; an unwritten position j points
-        # at j + n, and entries n.. point at themselves. Following a chain ends on the unwritten
-        # position k whose life ends up at j, or one hop further on k + n: taken modulo n both
-        # are k, so no np.where is needed to tell them apart.
-        pointer = _unwritten_pointers(n).copy()
-        np.minimum.at(pointer, destinations, sources)
-        # Each hop of a chain is a different mover, so reaching k takes at most len(sources)
-        # hops: bit_length(len(sources) - 1) doublings cover that; further ones change nothing.
-        for _ in range((sources.size - 1).bit_length()):
-            pointer = pointer[pointer]
-        new_state = original.take(pointer[:n], mode="wrap")
-        new_state[sources] = 1.0
-        sources_list = sources.tolist()
-        destinations_list = destinations.tolist()
-    else:
-        new_state = original.copy()
-        sources_list = destinations_list = []
-    new_state[replaced] = 1.0
-    return new_state, replaced.tolist(), sources_list, destinations_list, wrong
+def _record_lists(
+    record: np.ndarray, n: int, counts: tuple[int, int, int]
+) -> tuple[list[int], list[int], list[int], list[int], list[int]]:
+    """The kernels' record as lists: replaced, inward sources, their targets, wrong sources and
+    all move sources (inward and wrong together)."""
+    replaced, inward, wrong = counts
+    return (
+        record[n - replaced : n].tolist(),
+        record[2 * n - inward : 2 * n].tolist(),
+        record[3 * n - inward : 3 * n].tolist(),
+        record[4 * n - wrong : 4 * n].tolist(),
+        record[5 * n - inward - wrong : 5 * n].tolist(),
+    )
 
 
-@functools.cache
-def _unwritten_pointers(n: int) -> np.ndarray:
-    pointers = np.concatenate([np.arange(n), np.arange(n)]) + n
-    pointers.flags.writeable = False
-    return pointers
+# The kernels apply the rows one by one from the outermost cutter inwards, exactly as SPEC.md
+# words it, compiled so that a stroke costs one call instead of a Python loop over the rows or
+# some thirty small numpy operations. ``record`` holds five regions of n: replaced cutters,
+# inward-move sources, their targets, wrong-move sources and all move sources, each filled from
+# its end so that the used tail is ascending. They return how many of each kind there were.
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply_row(i, target, after, record, counts):  # pragma: no cover - compiled
+    n = after.shape[0]
+    if target == i:
+        after[i] = 1.0
+        counts[0] += 1
+        record[n - counts[0]] = i
+    elif 0 <= target < i:
+        after[target] = after[i]
+        after[i] = 1.0
+        counts[1] += 1
+        record[2 * n - counts[1]] = i
+        record[3 * n - counts[1]] = target
+        record[5 * n - counts[1] - counts[2]] = i
+    elif target > i:
+        counts[2] += 1
+        record[4 * n - counts[2]] = i
+        record[5 * n - counts[1] - counts[2]] = i
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply_targets_kernel(targets, state, after, record):  # pragma: no cover - compiled
+    after[:] = state
+    counts = np.zeros(3, dtype=np.int64)
+    for i in range(state.shape[0] - 1, -1, -1):
+        _apply_row(i, targets[i], after, record, counts)
+    return counts[0], counts[1], counts[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _decode_apply_kernel(action, threshold, state, after, record):  # pragma: no cover - compiled
+    n = state.shape[0]
+    after[:] = state
+    counts = np.zeros(3, dtype=np.int64)
+    for i in range(n - 1, -1, -1):
+        base = i * n
+        # Branch-free maximum first, in four independent running maxima so that the compare
+        # latency overlaps (a plain running argmax mispredicts on most rows of a random agent
+        # output); only a row that reaches the threshold is searched for its first maximum. The
+        # maximum of finite values does not depend on the order it is taken in. A NaN anywhere
+        # in the row leaves the cutter alone: numpy's argmax lands on the first NaN, and NaN
+        # never reaches the threshold.
+        m0 = m1 = m2 = m3 = action[base]
+        has_nan = m0 != m0
+        j = 1
+        while j + 4 <= n:
+            v0 = action[base + j]
+            v1 = action[base + j + 1]
+            v2 = action[base + j + 2]
+            v3 = action[base + j + 3]
+            m0 = v0 if v0 > m0 else m0
+            m1 = v1 if v1 > m1 else m1
+            m2 = v2 if v2 > m2 else m2
+            m3 = v3 if v3 > m3 else m3
+            has_nan |= (v0 != v0) | (v1 != v1) | (v2 != v2) | (v3 != v3)
+            j += 4
+        while j < n:
+            v0 = action[base + j]
+            m0 = v0 if v0 > m0 else m0
+            has_nan |= v0 != v0
+            j += 1
+        m0 = m1 if m1 > m0 else m0
+        m2 = m3 if m3 > m2 else m2
+        best_v = m2 if m2 > m0 else m0
+        if has_nan or not best_v >= threshold:
+            continue
+        best_j = 0
+        while action[base + best_j] != best_v:
+            best_j += 1
+        _apply_row(i, best_j, after, record, counts)
+    return counts[0], counts[1], counts[2]
+
+
+def warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the kernels for every action precision now, so that
+    the first stroke or request does not pay for it (about 3 s cold, 0.3 s cached)."""
+    state = np.ones(2)
+    for dtype in (np.float32, np.float64):
+        decode_and_apply(np.zeros(4, dtype=dtype), state)
+    apply_targets_fast(state, np.full(2, LEAVE))
 
 
 @functools.cache

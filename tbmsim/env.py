@@ -12,7 +12,7 @@ from gymnasium import spaces
 from tbmsim.actions import Plan, apply_targets_fast, decode_and_apply
 from tbmsim.config import SiteConfig, build_config
 from tbmsim.geology import Geology, generate_geology, load_geology_log
-from tbmsim.reward import bearing_failure, reward
+from tbmsim.reward import bearing_failure, stroke_reward
 
 __all__ = ["CutterChangingEnv", "ENV_ID"]
 
@@ -136,7 +136,11 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
     def step_plan(self, plan: Plan) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Step with a :class:`Plan` instead of an action vector (same semantics)."""
         self._check_running()
-        return self._finish_stroke(*apply_targets_fast(self.state, plan.to_targets(self.n_cutters)))
+        state, replaced, inward, destinations, wrong = apply_targets_fast(
+            self.state, plan.to_targets(self.n_cutters)
+        )
+        moved = sorted(inward + wrong) if wrong else inward
+        return self._finish_stroke(state, replaced, inward, destinations, wrong, moved)
 
     def _check_running(self) -> None:
         if self.geology is None:
@@ -151,17 +155,24 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         inward: list[int],
         destinations: list[int],
         wrong: list[int],
+        moved: list[int],
     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Reward the state after the action, then bore the stroke."""
+        """Reward the state after the action, then bore the stroke. ``moved``: the sources of
+        all moves, inward and wrong, ascending."""
         s = self.stroke
-        moved = sorted(inward + wrong) if wrong else inward
         blocky = self._blocky_broken
         if self._paper_bearing_check:
             failed = s > 0 and bool(blocky[s - 1]) and bearing_failure(state, blocky[s - 1])
         else:
             failed = bool(blocky[s]) and bearing_failure(state, blocky[s])
-        r = reward(state, replaced, moved, failed, self.config)
+        # Life is never negative, so "good" (> 0) is "non-zero"; both lists are ascending.
         good = int(np.count_nonzero(state))
+        if replaced and moved:
+            span = max(replaced[-1], moved[-1]) - min(replaced[0], moved[0])
+        else:
+            acted = replaced or moved
+            span = acted[-1] - acted[0] if acted else 0
+        r = stroke_reward(good, replaced, moved, span, failed, self.config)
 
         state -= self._wear[s]
         np.maximum(state, 0.0, out=state)

@@ -16,7 +16,7 @@ import numpy as np
 
 from tbmsim.config import SiteConfig
 
-__all__ = ["reward", "bearing_failure"]
+__all__ = ["reward", "bearing_failure", "stroke_reward"]
 
 
 def reward(
@@ -29,11 +29,27 @@ def reward(
     """Reward of the state after the action.
 
     ``replaced`` are the replaced cutters, ``moved`` the sources of all moves (inward and
-    wrong, each counted at its source position).
+    wrong, each counted at its source position), in any order.
     """
-    n = config.n_cutters
     # Life is never negative, so "good" (> 0) is "non-zero".
-    n_good = int(np.count_nonzero(np.asarray(state_after)))
+    n_good = int(np.count_nonzero(state_after))
+    acted = [*replaced, *moved]
+    span = max(acted) - min(acted) if acted else 0
+    return stroke_reward(n_good, replaced, moved, span, bearing_failure, config)
+
+
+def stroke_reward(
+    n_good: int,
+    replaced: Sequence[int],
+    moved: Sequence[int],
+    span: int,
+    bearing_failure: bool,
+    config: SiteConfig,
+) -> float:
+    """:func:`reward` from what it reads off the state: ``n_good`` cutters with life left and
+    ``span`` = d_c, the largest minus the smallest acted-on index. For the environment, which
+    has both at hand every stroke."""
+    n = config.n_cutters
     if n_good < n * config.good_cutter_threshold:
         return -1.0
     if config.check_bearing_failure and bearing_failure:
@@ -44,14 +60,12 @@ def reward(
     c_w = config.cutter_weight_sum
     c_rw = sum(map(weight, replaced))
     c_mw = sum(map(weight, moved))
-    # d_c = max - min of the acted-on indices; the published code adds 1 (SPEC.md follows it).
-    acted = [*replaced, *moved]
-    d_c = max(acted) - min(acted)
+    # The published code adds 1 to d_c (SPEC.md follows it).
     return (
         n_good / n
         - config.alpha * c_rw / c_w
         - config.beta * c_mw / c_w
-        - config.gamma * (d_c + 1) / n
+        - config.gamma * (span + 1) / n
         - config.delta
     )
 

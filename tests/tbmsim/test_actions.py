@@ -123,7 +123,7 @@ def test_plan_is_canonical():
     assert Plan.build(replace=[2], moves=[(4, 0)]).acted_on == (2, 4)
 
 
-def test_closed_form_matches_sequential_application_on_random_plans():
+def test_apply_targets_matches_sequential_application_on_random_plans():
     rng = np.random.default_rng(0)
     n = 12
     for _ in range(2000):
@@ -139,7 +139,7 @@ def test_closed_form_matches_sequential_application_on_random_plans():
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 31, 32, 33, 41, 64])
 def test_longest_chains_resolve(n):
     # Every cutter but the centre one moves one position inward: the life that ends up at 0
-    # comes from n - 1 in n - 1 hops, the most pointer jumping ever has to resolve.
+    # comes from n - 1, carried along the whole chain.
     state = np.linspace(0.1, 0.9, n)
     targets = np.arange(n) - 1
     after = apply_targets(state, targets).state
@@ -166,10 +166,33 @@ def test_fused_decode_and_apply_matches_the_two_steps():
                 a = rng.integers(-1, 2, n * n)
             targets = decode_targets(a, n)
             two_steps = apply_targets(state, targets)
-            after, replaced, inward, destinations, wrong = decode_and_apply(a, state)
+            after, replaced, inward, destinations, wrong, moved = decode_and_apply(a, state)
             np.testing.assert_array_equal(after, two_steps.state)
             np.testing.assert_array_equal(after, sequential(state, targets))
             assert replaced == two_steps.replaced
             assert inward == two_steps.moved_inward
             assert destinations == targets[inward].tolist()
             assert wrong == two_steps.moved_wrong
+            assert moved == two_steps.moved
+
+
+def test_fused_decode_reads_any_layout_and_refuses_a_wrong_length():
+    from tbmsim.actions import decode_and_apply
+
+    rng = np.random.default_rng(4)
+    n = 6
+    state = rng.uniform(0, 1, n)
+    wide = rng.uniform(-1, 1, (n * n, 2)).astype(np.float32)
+    strided = wide[:, 0]  # a column view: not contiguous
+    assert not strided.flags.c_contiguous
+    after = decode_and_apply(strided, state)[0]
+    np.testing.assert_array_equal(after, sequential(state, decode_targets(strided, n)))
+    np.testing.assert_array_equal(
+        decode_and_apply(strided.reshape(n, n), state)[0], after
+    )  # a 2-D (n, n) action is read row by row like the flat one
+    half = strided.astype(np.float16)  # neither float32 nor float64: read as float64
+    np.testing.assert_array_equal(
+        decode_and_apply(half, state)[0], sequential(state, decode_targets(half, n))
+    )
+    with pytest.raises(ValueError, match="action: expected 36 values"):
+        decode_and_apply(np.zeros(35, dtype=np.float32), state)
