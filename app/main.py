@@ -26,6 +26,7 @@ from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
 from app.services.registry import ModelRegistry
+from tbmsim.actions import warm_up_kernels
 
 log = logging.getLogger("app")
 STATIC_DIR = Path(__file__).resolve().parent / "static"
@@ -62,6 +63,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         raise
     registry = ModelRegistry(settings.models_dir, settings.active_model)
     registry.reload()
+    # The plan kernels compile or load on first use: pay it here, not in the first request.
+    warm_up_kernels()
     try:
         advisor = Advisor(settings.rule_settings)
     except ValueError as err:

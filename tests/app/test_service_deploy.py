@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import re
 import shlex
 import subprocess
@@ -115,3 +116,18 @@ def test_dockerfile_installs_the_same_pins_and_copies_what_exists():
                 assert (ROOT / source).exists(), f"Dockerfile copies missing {source}"
     cmd = re.search(r"^CMD (\[.*\])$", DOCKERFILE, re.M).group(1)
     _check_uvicorn(yaml.safe_load(cmd))
+
+
+def test_dockerfile_build_time_python_runs(tmp_path):
+    # The image fills numba's cache at build time; the command must work against this tree.
+    snippets = re.findall(r'python -c "([^"]+)"', DOCKERFILE.split("USER ")[0])
+    assert snippets, "the Dockerfile no longer warms the kernels at build time"
+    cache = tmp_path / "numba-cache"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    for code in snippets:
+        subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)
+    assert any(cache.rglob("*.nbi")), "nothing was cached where NUMBA_CACHE_DIR points"
+    # ... and the service's user must be able to read (and extend) that cache.
+    cache_dir = re.search(r"^ENV NUMBA_CACHE_DIR=(\S+)$", DOCKERFILE, re.M).group(1)
+    chown = re.search(r"chown -R tbm ([^\n]+)", DOCKERFILE).group(1).split()
+    assert cache_dir in chown
