@@ -41,6 +41,10 @@ def measure(actions: np.ndarray, loop_share: int, rounds: int) -> dict[str, floa
     loop_env = make_env(len(actions) * rounds, seed=1)
     loop = LoopStroke(loop_env.config, loop_env.geology)
     loop_actions = actions[: max(1, len(actions) // loop_share)]
+    # One untimed stroke each first: the environment's compiled kernel is loaded (or compiled)
+    # on its first call, which is start-up cost, not stroke cost.
+    make_env(1, seed=0).step(actions[0])
+    LoopStroke(loop_env.config, make_env(1, seed=0).geology).step(actions[0])
     vec_rates, loop_rates = [], []
     for _ in range(rounds):
         vec_rates.append(len(actions) / time_block(vec_env.step, actions))
