@@ -1,6 +1,6 @@
 """Steps per second of the environment, vectorised vs. a per-cutter loop, in the same run.
 
-    python bench/env_speed.py [--steps 1000] [--rounds 9] [--out bench/results/env_speed.json]
+    python bench/env_speed.py [--steps 1000] [--rounds 15] [--out bench/results/env_speed.json]
 
 Writes JSON with steps/s for random actions and for the no-op action, for both versions, and
 their ratio (target: at least 10x). Actions are drawn before timing so only the stroke is timed;
@@ -62,7 +62,7 @@ def measure(actions: np.ndarray, loop_share: int, rounds: int) -> dict[str, floa
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000, help="strokes per round")
-    parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument(
         "--loop-share", type=int, default=10, help="the loop version runs steps/N per round"
     )
