@@ -93,7 +93,6 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
         self.n_cutters = n
         self.observation_space = spaces.Box(0.0, 1.0, (n,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (n * n,), dtype=np.float32)
-        self._wear_per_rotation = self.config.rolling_distances / self.config.cutter_life
         self._paper_bearing_check = self.config.bearing_check_mode == "paper"
         self.geology: Geology | None = None
         self.state = np.ones(n, dtype=np.float64)
@@ -109,8 +108,11 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
             self.geology = generate_geology(self.config, self.np_random)
         g = self.geology
         # Per-stroke wear of every cutter in one vectorised product; step() then only subtracts.
+        # Evaluated in SPEC.md's order, rotations * rolling distance / cutter life, so that the
+        # lives agree to the last bit with an implementation written from it.
         rotations = self.config.stroke_length / (g.penetration / 1000.0)
-        self._wear = rotations[:, None] * self._wear_per_rotation[None, :]
+        self._wear = rotations[:, None] * self.config.rolling_distances[None, :]
+        self._wear /= self.config.cutter_life
         self._blocky_broken = [b.tolist() for b in g.blocky_broken]
         self._per_stroke = list(
             zip(
