@@ -45,23 +45,38 @@ __all__ = [
     "MANIFEST_FILE",
     "Manifest",
     "OBSERVATION_FEATURES",
+    "STROKES_LEFT_SCALE",
+    "build_observation",
     "library_versions",
     "load_checkpoint",
     "rebuild_sb3_model",
     "save_checkpoint",
     "scan_models",
+    "site_mean_wear",
     "write_manifest",
 ]
 
 MANIFEST_FILE = "manifest.json"
 MAX_MANIFEST_BYTES = 1 << 20
 MODEL_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
-# Observation blocks a checkpoint may be trained on, each ``n_cutters`` values long.
+# ``strokes_left`` is divided by this many strokes (and clipped to 1): the urgency rule's
+# horizon (about 50 strokes) then sits near 0.25, and every cutter's scale is the same.
+STROKES_LEFT_SCALE = 200.0
+# Observation blocks a checkpoint may be trained on, each ``n_cutters`` values long. Each is
+# built from the cutter lives and the manifest's site alone (``wear_last_stroke`` also from the
+# last stroke), so the service rebuilds it from a request (:func:`build_observation`).
 OBSERVATION_FEATURES: dict[str, str] = {
     "cutter_life": "life of each cutter, 1 new, 0 broken or worn out",
     "wear_last_stroke": "life lost by each cutter in the last stroke (life after the last plan "
     "minus life now, floored at 0; 0 before the first stroke)",
+    "cutter_broken": "1 where a cutter's life is 0 or below (broken or worn out), else 0",
+    "strokes_left": "strokes each cutter lasts at its mean wear per stroke on the manifest's "
+    "site (life / tbmsim.policies.mean_wear_per_stroke, 50 training geologies), divided by "
+    f"{STROKES_LEFT_SCALE:g} strokes and clipped to [0, 1] (1: {STROKES_LEFT_SCALE:g} strokes "
+    "or more)",
 }
+# The features that need the site's mean wear per stroke.
+_WEAR_FEATURES = frozenset({"strokes_left"})
 _TARGET_PREFIXES = ("actor_target.", "critic_target.")
 
 
@@ -126,6 +141,72 @@ class Manifest(BaseModel):
         if sizes is not None and any(s < 1 for s in sizes):
             raise ValueError("layer sizes must be at least 1")
         return sizes
+
+
+def site_mean_wear(config: SiteConfig) -> np.ndarray:
+    """The site's mean life lost per stroke per cutter (``tbmsim.policies.mean_wear_per_stroke``,
+    50 geologies of training seeds), computed once per site; read-only."""
+    # Keyed by the config's JSON: SiteConfig objects cannot be cache keys, because comparing
+    # two equal ones compares their cached numpy properties too, which raises.
+    return _mean_wear_of(config.model_dump_json())
+
+
+@functools.lru_cache(maxsize=32)
+def _mean_wear_of(config_json: str) -> np.ndarray:
+    from tbmsim.policies import mean_wear_per_stroke
+
+    config = SiteConfig.model_validate_json(config_json)
+    wear = np.asarray(mean_wear_per_stroke(config), dtype=np.float64).reshape(-1)
+    wear.flags.writeable = False
+    return wear
+
+
+def build_observation(
+    features: list[str] | tuple[str, ...],
+    cutter_life: np.ndarray,
+    *,
+    wear: np.ndarray | None = None,
+    previous_life_after: np.ndarray | None = None,
+) -> np.ndarray:
+    """The observation of ``features`` (see :data:`OBSERVATION_FEATURES`), float32.
+
+    ``cutter_life`` is one state ``(n,)`` or a batch ``(B, n)``; the feature blocks are
+    concatenated along the last axis. ``wear`` (the site's :func:`site_mean_wear`) is needed by
+    ``strokes_left``; ``previous_life_after`` (same shape as ``cutter_life``, None at the start
+    of a drive) by ``wear_last_stroke``. No geology is drawn here: this runs per request.
+    """
+    life = np.asarray(cutter_life, dtype=np.float64)
+    blocks = []
+    for feature in features:
+        if feature == "cutter_life":
+            blocks.append(life)
+        elif feature == "wear_last_stroke":
+            if previous_life_after is None:
+                blocks.append(np.zeros_like(life))
+            else:
+                before = np.asarray(previous_life_after, dtype=np.float64)
+                if before.shape != life.shape:
+                    raise ValueError(
+                        f"previous_life_after: expected {life.shape[-1]} values, "
+                        f"got {before.shape[-1] if before.ndim else 1}"
+                    )
+                blocks.append(np.clip(before - life, 0.0, None))
+        elif feature == "cutter_broken":
+            blocks.append((life <= 0).astype(np.float64))
+        elif feature == "strokes_left":
+            if wear is None:
+                raise ValueError("strokes_left needs the site's mean wear per stroke")
+            per_stroke = np.asarray(wear, dtype=np.float64)
+            if per_stroke.shape != life.shape[-1:]:
+                raise ValueError(
+                    f"wear: expected {life.shape[-1]} values, got {per_stroke.shape[-1]}"
+                )
+            with np.errstate(divide="ignore", invalid="ignore"):
+                left = np.where(per_stroke > 0, life / per_stroke, np.inf)
+            blocks.append(np.clip(left / STROKES_LEFT_SCALE, 0.0, 1.0))
+        else:
+            raise ValueError(f"unknown observation feature {feature!r}")
+    return np.concatenate(blocks, axis=-1).astype(np.float32)
 
 
 def _activation(name: str) -> nn.Module:
@@ -319,22 +400,21 @@ class Checkpoint:
         life = np.asarray(cutter_life, dtype=np.float64).reshape(-1)
         if life.shape[0] != self.n_cutters:
             raise ValueError(f"cutter_life: expected {self.n_cutters} values, got {life.shape[0]}")
-        blocks = []
-        for feature in self.manifest.observation_features:
-            if feature == "cutter_life":
-                blocks.append(life)
-            elif feature == "wear_last_stroke":
-                if previous_life_after is None:
-                    blocks.append(np.zeros_like(life))
-                else:
-                    before = np.asarray(previous_life_after, dtype=np.float64).reshape(-1)
-                    if before.shape != life.shape:
-                        raise ValueError(
-                            f"previous_life_after: expected {self.n_cutters} values, "
-                            f"got {before.shape[0]}"
-                        )
-                    blocks.append(np.clip(before - life, 0.0, None))
-        return np.concatenate(blocks).astype(np.float32)
+        features = self.manifest.observation_features
+        before = None
+        if previous_life_after is not None and "wear_last_stroke" in features:
+            before = np.asarray(previous_life_after, dtype=np.float64).reshape(-1)
+            if before.shape != life.shape:
+                raise ValueError(
+                    f"previous_life_after: expected {self.n_cutters} values, got {before.shape[0]}"
+                )
+        wear = self.mean_wear if _WEAR_FEATURES.intersection(features) else None
+        return build_observation(features, life, wear=wear, previous_life_after=before)
+
+    @functools.cached_property
+    def mean_wear(self) -> np.ndarray:
+        """The site's mean wear per stroke per cutter (``strokes_left``), drawn once per site."""
+        return site_mean_wear(self.site_config)
 
     def _tensor(self, values: np.ndarray, size: int, name: str) -> torch.Tensor:
         array = np.asarray(values, dtype=np.float32).reshape(-1)
@@ -487,6 +567,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         raise CheckpointError(
             f"{weights_path}: weights do not match the manifest: {message}"
         ) from None
+    if _WEAR_FEATURES.intersection(manifest.observation_features):
+        site_mean_wear(site)  # drawn now, so no request pays for the geologies
     return Checkpoint(folder, manifest, site, n, weights, networks)
 
 
