@@ -16,19 +16,26 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium import spaces
 from torch import nn
 from torch.nn import functional as F
 
 from tbmsim.actions import ACT_THRESHOLD, LEAVE, Plan
+from tbmsim.checkpoint import OBSERVATION_FEATURES, build_observation, site_mean_wear
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 
 __all__ = [
     "ACT_LOGIT",
     "ActorPolicy",
+    "DEFAULT_FEATURES",
+    "TRAINABLE_FEATURES",
     "Demonstrations",
+    "FeatureObservation",
+    "Observer",
     "actor_logits",
     "collect",
     "column_logits",
@@ -43,6 +50,62 @@ __all__ = [
 
 # The pre-tanh value at which a decoded row starts to act.
 ACT_LOGIT = float(np.arctanh(ACT_THRESHOLD))
+# The observation the published clones were trained on: the cutter lives only.
+DEFAULT_FEATURES: tuple[str, ...] = ("cutter_life",)
+# Features an actor can be trained on here: built from the lives and the site alone (no history).
+TRAINABLE_FEATURES: tuple[str, ...] = tuple(
+    f for f in OBSERVATION_FEATURES if f != "wear_last_stroke"
+)
+
+
+class Observer:
+    """Cutter lives -> the actor's observation of ``features``, exactly as
+    ``tbmsim.checkpoint.Checkpoint.observe`` builds it for the service (same function, same
+    mean wear), for one state ``(n,)`` or a batch ``(B, n)``. With the default features it
+    returns the lives unchanged (float32), so earlier runs reproduce bit for bit."""
+
+    def __init__(self, config: SiteConfig, features: Sequence[str] = DEFAULT_FEATURES) -> None:
+        features = tuple(features)
+        unknown = [f for f in features if f not in TRAINABLE_FEATURES]
+        if unknown or not features or len(set(features)) != len(features):
+            raise ValueError(
+                f"features {list(features)}: each at most once, from {list(TRAINABLE_FEATURES)}"
+            )
+        self.features = features
+        self.n_cutters = config.n_cutters
+        self.wear = site_mean_wear(config) if "strokes_left" in features else None
+
+    @property
+    def plain(self) -> bool:
+        return self.features == DEFAULT_FEATURES
+
+    @property
+    def size(self) -> int:
+        return self.n_cutters * len(self.features)
+
+    def life_offset(self) -> int | None:
+        """Where the cutter lives start in the observation (None: not observed)."""
+        if "cutter_life" not in self.features:
+            return None
+        return self.features.index("cutter_life") * self.n_cutters
+
+    def __call__(self, life: np.ndarray) -> np.ndarray:
+        if self.plain:
+            return np.asarray(life, dtype=np.float32)
+        return build_observation(self.features, life, wear=self.wear)
+
+
+class FeatureObservation(gym.ObservationWrapper):
+    """The cutter-changing env observed through an :class:`Observer` (its observation space
+    sizes the SB3 networks and the checkpoint's ``observation_shape``)."""
+
+    def __init__(self, env: CutterChangingEnv, observer: Observer) -> None:
+        super().__init__(env)
+        self.observer = observer
+        self.observation_space = spaces.Box(0.0, 1.0, (observer.size,), dtype=np.float32)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return self.observer(observation)
 
 
 def td3_preset(net_arch: Sequence[int] = (256, 256), **overrides: Any) -> dict[str, Any]:
@@ -77,12 +140,17 @@ def td3_preset(net_arch: Sequence[int] = (256, 256), **overrides: Any) -> dict[s
     return preset
 
 
-def make_td3(config: SiteConfig, preset: dict[str, Any], seed: int):
-    """An SB3 TD3 agent on the cutter-changing env built exactly as the trainer builds it."""
+def make_td3(
+    config: SiteConfig, preset: dict[str, Any], seed: int, observer: Observer | None = None
+):
+    """An SB3 TD3 agent on the cutter-changing env built exactly as the trainer builds it;
+    with a non-default ``observer`` the env is observed through it."""
     from trainer.presets import build_preset
 
     built = build_preset(preset)
-    env = CutterChangingEnv(config=config)
+    env: gym.Env = CutterChangingEnv(config=config)
+    if observer is not None and not observer.plain:
+        env = FeatureObservation(env, observer)
     kwargs = built.algorithm_kwargs(int(np.prod(env.action_space.shape)))
     return built.algorithm_class()("MlpPolicy", env, seed=seed, device="cpu", verbose=0, **kwargs)
 
@@ -152,19 +220,22 @@ def training_columns(targets: torch.Tensor, n: int, extra: int, generator: torch
     return torch.unique(chosen)
 
 
-def init_zero_detectors(actor_mu: nn.Sequential, n: int, sharpness: float = 10_000.0) -> None:
-    """Start the first n hidden units as "cutter i is at 0" detectors, relu(1 - sharpness*x_i).
+def init_zero_detectors(
+    actor_mu: nn.Sequential, n: int, sharpness: float = 10_000.0, offset: int = 0
+) -> None:
+    """Start the first n hidden units as "cutter i is at 0" detectors, relu(1 - sharpness*x_i),
+    ``x`` being the lives at inputs ``offset .. offset+n-1``.
 
     Whether any cutter is at exactly 0 decides every entry; a freshly initialised ReLU layer
     needs thousands of steps to grow weights steep enough to tell 0 from 0.01. The units stay
     trainable: this is a starting point, not a fixed feature.
     """
     first: nn.Linear = actor_mu[0]
-    if first.out_features < n or first.in_features < n:
+    if first.out_features < n or first.in_features < offset + n:
         return
     with torch.no_grad():
         first.weight[:n].zero_()
-        first.weight[:n, :n] = -sharpness * torch.eye(n)
+        first.weight[:n, offset : offset + n] = -sharpness * torch.eye(n)
         first.bias[:n] = 1.0
 
 
@@ -185,16 +256,25 @@ class Demonstrations:
 
 
 class ActorPolicy:
-    """A TD3 actor as a :mod:`tbmsim.evaluation` policy (deterministic, no noise)."""
+    """A TD3 actor as a :mod:`tbmsim.evaluation` policy (deterministic, no noise); the env's
+    cutter lives go through ``observe`` (an :class:`Observer`) first when given."""
 
-    def __init__(self, actor_mu: nn.Sequential, name: str = "bc-td3") -> None:
+    def __init__(
+        self,
+        actor_mu: nn.Sequential,
+        name: str = "bc-td3",
+        observe: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
         self.actor_mu = actor_mu
         self.name = name
+        self.observe = observe
 
     def reset(self) -> None:
         pass
 
     def __call__(self, observation: np.ndarray) -> np.ndarray:
+        if self.observe is not None:
+            observation = self.observe(observation)
         with torch.inference_mode():
             obs = torch.as_tensor(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
             return self.actor_mu(obs)[0].numpy()
@@ -205,11 +285,13 @@ def _run_batched(
     config: SiteConfig,
     seeds: Sequence[int],
     label: Callable[[np.ndarray], Plan] | None = None,
+    observe: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray], list[Plan]]:
     """Run one episode per seed in lockstep so the actor is called on a batch per stroke.
 
-    Returns the episode rewards and, when ``label`` is given, every observation with the
-    demonstrator's plan for it.
+    ``act`` and ``label`` see the cutter lives. Returns the episode rewards and, when ``label``
+    is given, every observation (through ``observe`` when given) with the demonstrator's plan
+    for it.
     """
     envs = [CutterChangingEnv(config=config) for _ in seeds]
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
@@ -218,7 +300,7 @@ def _run_batched(
     plans: list[Plan] = []
     for _ in range(config.strokes_per_episode):
         if label is not None:
-            seen.append(obs.copy())
+            seen.append(obs.copy() if observe is None else observe(obs))
             plans.extend(label(o) for o in obs)
         decisions = act(obs)
         nxt = []
@@ -233,8 +315,12 @@ def _run_batched(
     return totals, seen, plans
 
 
-def _actor_act(actor_mu: nn.Sequential) -> Callable[[np.ndarray], list[np.ndarray]]:
+def _actor_act(
+    actor_mu: nn.Sequential, observe: Callable[[np.ndarray], np.ndarray] | None = None
+) -> Callable[[np.ndarray], list[np.ndarray]]:
     def act(obs: np.ndarray) -> list[np.ndarray]:
+        if observe is not None:
+            obs = observe(obs)
         with torch.inference_mode():
             return list(actor_mu(torch.as_tensor(obs, dtype=torch.float32)).numpy())
 
@@ -246,9 +332,12 @@ def collect(
     config: SiteConfig,
     seeds: Sequence[int],
     actor_mu: nn.Sequential | None = None,
+    observe: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[Demonstrations, np.ndarray]:
     """Label every state visited with the rule's plan; states come from the rule itself or,
-    with ``actor_mu``, from the clone (DAgger). Returns the data and the episode rewards."""
+    with ``actor_mu``, from the clone (DAgger). The rule reads the lives; the data (and the
+    clone) hold them through ``observe`` when given. Returns the data and the episode
+    rewards."""
     if hasattr(rule, "reset"):
         rule.reset()
     if actor_mu is None:
@@ -256,15 +345,20 @@ def collect(
         def act(obs: np.ndarray) -> list[Plan]:
             return [rule(o) for o in obs]
     else:
-        act = _actor_act(actor_mu)
-    totals, seen, plans = _run_batched(act, config, seeds, label=rule)
+        act = _actor_act(actor_mu, observe)
+    totals, seen, plans = _run_batched(act, config, seeds, label=rule, observe=observe)
     n = config.n_cutters
     return Demonstrations(np.concatenate(seen), decision_targets(plans, n)), totals
 
 
-def evaluate_actor(actor_mu: nn.Sequential, config: SiteConfig, seeds: Sequence[int]) -> float:
+def evaluate_actor(
+    actor_mu: nn.Sequential,
+    config: SiteConfig,
+    seeds: Sequence[int],
+    observe: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> float:
     """Mean episode reward of the deterministic actor on ``seeds`` (batched, for validation)."""
-    totals, _, _ = _run_batched(_actor_act(actor_mu), config, seeds)
+    totals, _, _ = _run_batched(_actor_act(actor_mu, observe), config, seeds)
     return float(totals.mean())
 
 

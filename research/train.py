@@ -3,6 +3,10 @@ fine-tune it with TD3, and save it as an SB3 model and a tbmsim checkpoint.
 
     python -m research.train --seed 0 --timesteps 200000 --out runs/bc-0
 
+``--features`` picks the observation (``tbmsim.checkpoint.OBSERVATION_FEATURES``; default the
+cutter lives only, as the published clones); the checkpoint's manifest declares it, and the
+service rebuilds it with ``Checkpoint.observe``.
+
 ``--timesteps`` counts environment strokes: the rule's own episodes first, then DAgger episodes
 driven by the clone, then TD3 fine-tuning steps (``--td3-steps``, part of the same budget).
 """
@@ -18,7 +22,10 @@ import numpy as np
 import torch
 
 from research.agent import (
+    DEFAULT_FEATURES,
+    TRAINABLE_FEATURES,
     Clock,
+    Observer,
     collect,
     evaluate_actor,
     fit,
@@ -92,7 +99,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--rule-settings", type=Path, default=DEFAULT_RULE_SETTINGS)
     p.add_argument("--cutter-life", type=float, default=None)
     p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
+    p.add_argument(
+        "--features",
+        nargs="+",
+        choices=TRAINABLE_FEATURES,
+        default=list(DEFAULT_FEATURES),
+        help="observation blocks, n_cutters values each (default: cutter_life only)",
+    )
     args = p.parse_args(argv)
+    if len(set(args.features)) != len(args.features):
+        p.error("--features: a feature is listed twice")
     for name in (
         "timesteps",
         "demo_episodes",
@@ -130,10 +146,13 @@ def main(argv: list[str] | None = None) -> int:
     config, overrides = site_from_args(args)
     rule = load_rule(config, args.rule_settings)
     preset = td3_preset(args.net_arch)
-    model = make_td3(config, preset, args.seed)
+    observer = Observer(config, args.features)
+    observe = None if observer.plain else observer
+    model = make_td3(config, preset, args.seed, observer)
     actor_mu = model.actor.mu
-    if not args.no_zero_detectors:
-        init_zero_detectors(actor_mu, config.n_cutters)
+    offset = observer.life_offset()
+    if not args.no_zero_detectors and offset is not None:
+        init_zero_detectors(actor_mu, config.n_cutters, offset=offset)
     clock = Clock()
     n_s = config.strokes_per_episode
     next_seed = TRAIN_SEED_BASE + args.seed * SEEDS_PER_RUN
@@ -142,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     steps = 0
 
     def record(phase: str, loss: float | None) -> float:
-        value = evaluate_actor(actor_mu, config, val_seeds)
+        value = evaluate_actor(actor_mu, config, val_seeds, observe)
         curve.append(
             {"phase": phase, "steps": steps, "wall_s": clock(), "validation": value, "loss": loss}
         )
@@ -152,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     episodes = max(1, min(args.demo_episodes, args.timesteps // n_s))
     seeds = list(range(next_seed, next_seed + episodes))
     next_seed += episodes
-    data, _ = collect(rule, config, seeds)
+    data, _ = collect(rule, config, seeds, observe=observe)
     steps += episodes * n_s
     optimizer, loss = fit(
         actor_mu,
@@ -169,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         episodes = max(1, min(args.dagger_episodes, (args.timesteps - steps) // n_s))
         seeds = list(range(next_seed, next_seed + episodes))
         next_seed += episodes
-        fresh, _ = collect(rule, config, seeds, actor_mu=actor_mu)
+        fresh, _ = collect(rule, config, seeds, actor_mu=actor_mu, observe=observe)
         steps += episodes * n_s
         data = data.extend(fresh)
         # Smaller steps as the data settles: the last errors are near the rule's thresholds.
@@ -199,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": clock(),
         "site_overrides": overrides,
         "demonstrator": rule.name,
+        "features": list(observer.features),
         "preset": preset,
         "best_validation": best_value,
         "best_at_steps": best_steps,
@@ -212,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     summary["checkpoint"] = save_tbmsim_checkpoint(model, args.out / "checkpoint", config, summary)
     if args.test_episodes:
-        summary["test"] = held_out_comparison(model, config, rule, args.test_episodes)
+        summary["test"] = held_out_comparison(model, config, rule, args.test_episodes, observe)
     (args.out / "curve.json").write_text(json.dumps(curve, indent=2) + "\n", encoding="utf-8")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(json.dumps({k: v for k, v in summary.items() if k != "preset"}, indent=2))
@@ -224,10 +244,13 @@ def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dic
     from tbmsim.checkpoint import save_checkpoint
 
     preset = summary["preset"]
+    features = summary.get("features", list(DEFAULT_FEATURES))
+    plain = tuple(features) == DEFAULT_FEATURES
     checkpoint = save_checkpoint(
         model,
         folder,
-        model_id=f"bc-urgency-{summary['seed']}",
+        model_id=f"bc-urgency-{'' if plain else 'features-'}{summary['seed']}",
+        observation_features=features,
         net_arch=preset["net_arch"],
         critic_arch=preset["critic_arch"],
         activation=preset["activation"],
@@ -244,11 +267,15 @@ def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dic
     return str(checkpoint.path)
 
 
-def held_out_comparison(model, config: SiteConfig, rule: UrgencyRule, episodes: int) -> dict:
+def held_out_comparison(
+    model, config: SiteConfig, rule: UrgencyRule, episodes: int, observe=None
+) -> dict:
     """The clone, the repo's rules and the demonstrator on held-out seeds, paired."""
     from research.agent import ActorPolicy
 
-    agent = evaluate(ActorPolicy(model.actor.mu), config, episodes=episodes, seed=TEST_SEED_BASE)
+    agent = evaluate(
+        ActorPolicy(model.actor.mu, observe=observe), config, episodes=episodes, seed=TEST_SEED_BASE
+    )
     others = {
         "threshold": evaluate(ThresholdRule(), config, episodes=episodes, seed=TEST_SEED_BASE),
         "wear_forecast": evaluate(
