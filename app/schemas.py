@@ -144,7 +144,9 @@ class Recommendation(BaseModel):
     )
     recommended_source: RecommendedSource = Field(
         description="Which plan the service advises: 'model' or 'baseline' (the rule's plan, "
-        "when the model's is unsafe or scores below it)."
+        "when the model's is unsafe, when the model scored below this rule on held-out "
+        "episodes, or when the rule's plan scores more on this stroke and no held-out "
+        "evaluation shows the model beating the rule)."
     )
     baseline: Baseline
     tbm_id: str | None

@@ -22,7 +22,15 @@ from tbmsim.config import SiteConfig
 from tbmsim.policies import best_rule, load_best_rule
 from tbmsim.reward import bearing_failure, reward
 
-__all__ = ["Advice", "Advisor", "ScoredPlan", "plan_moves", "score_plan"]
+__all__ = [
+    "Advice",
+    "Advisor",
+    "HeldOut",
+    "ScoredPlan",
+    "held_out_against",
+    "plan_moves",
+    "score_plan",
+]
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,42 @@ def score_plan(
         bearing_failure=failed,
         warnings=safety_warnings(state, blocky_broken, config),
     )
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """The model's paired difference to a rule on held-out episodes, from its manifest."""
+
+    rule: str
+    episodes: int
+    mean: float
+    ci95_low: float
+    ci95_high: float
+
+    def describe(self) -> str:
+        return (
+            f"on {self.episodes} held-out episodes this model scored {self.mean:+.2f} "
+            f"[{self.ci95_low:+.2f}, {self.ci95_high:+.2f}] per episode against {self.rule}"
+        )
+
+
+def held_out_against(checkpoint: Checkpoint, rule_name: str) -> HeldOut | None:
+    """What the manifest's held-out evaluation says about the model against ``rule_name``;
+    None when it was not evaluated against that rule (a site's own rule, or no evaluation)."""
+    evaluation = checkpoint.manifest.evaluation or {}
+    paired = evaluation.get("paired_difference") or {}
+    if paired.get("versus") != rule_name:
+        return None
+    try:
+        return HeldOut(
+            rule=rule_name,
+            episodes=int(paired["n"]),
+            mean=float(paired["mean"]),
+            ci95_low=float(paired["ci95_low"]),
+            ci95_high=float(paired["ci95_high"]),
+        )
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 @dataclass(frozen=True)
@@ -192,16 +236,33 @@ class Advisor:
         baseline = score_plan(
             life, self.rule_plan(life, previous_after, config), blocky_broken, config
         )
+        rule = self.rule_for(config)
+        # Which plan to advise where the two differ: whole held-out episodes say more than this
+        # one stroke's reward, which favours whichever plan waits (module docstring).
+        held_out = held_out_against(checkpoint, rule.name) if scored.plan != baseline.plan else None
+        one_stroke_better = baseline.reward > scored.reward + 1e-12
         source = "model"
         if scored.warnings and not baseline.warnings:
             source = "baseline"
             warnings.append("the rule-based plan passes the safety checks that this plan fails")
-        if baseline.reward > scored.reward + 1e-12:
+        if held_out is not None and held_out.mean < 0:
             source = "baseline"
             warnings.append(
-                f"the rule-based plan ({self.rule_name}) scores {baseline.reward:.4f} on this "
-                f"state, more than this plan's {scored.reward:.4f}"
+                f"{held_out.describe()}; where their plans differ the rule's is advised"
             )
+        if one_stroke_better:
+            if source == "model" and held_out is not None and held_out.ci95_low > 0:
+                warnings.append(
+                    f"the rule-based plan ({rule.name}) scores {baseline.reward:.4f} on this "
+                    f"stroke, more than this plan's {scored.reward:.4f}, but "
+                    f"{held_out.describe()}; this plan is advised"
+                )
+            else:
+                source = "baseline"
+                warnings.append(
+                    f"the rule-based plan ({rule.name}) scores {baseline.reward:.4f} on this "
+                    f"state, more than this plan's {scored.reward:.4f}"
+                )
         return Advice(
             model_plan=scored,
             do_nothing_reward=do_nothing.reward,

@@ -13,6 +13,8 @@ SMALL_SITE = SiteConfig(cutterhead_diameter=1.0)
 SMALL_N = SMALL_SITE.n_cutters
 DEFAULT_N = SiteConfig().n_cutters
 API_KEY = "s3cret-key"
+# Held-out paired difference (mean, 95% low, high) to the site's rule in two fixture manifests.
+HELD_OUT = {"small-replace-worse": (-0.5, -0.6, -0.4), "small-replace-better": (0.3, 0.1, 0.5)}
 
 
 def full_life(n: int = DEFAULT_N, **changes: float) -> list[float]:

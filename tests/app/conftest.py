@@ -8,6 +8,8 @@ Models (``models`` folder, ``DEFAULT`` names ``tiny-td3``):
 - ``small-history``: the 5-cutter site observing ``cutter_life`` and ``wear_last_stroke``.
 - ``small-crowded``: the 5-cutter site, moves cutters 4 and 3 both onto 1, and 2 onto 0.
 - ``idle``: the default site, never acts.
+- ``small-replace-worse`` / ``small-replace-better``: ``small-replace`` with a manifest whose
+  held-out evaluation puts it below / above the service's rule for that site (``HELD_OUT``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from app_support import DEFAULT_N, SMALL_N, SMALL_SITE
+from app_support import DEFAULT_N, HELD_OUT, SMALL_N, SMALL_SITE
 from fastapi.testclient import TestClient
 from service_fixtures import SpacesOnly, app_clients, drop_service_tables
 from stable_baselines3 import TD3
@@ -26,6 +28,7 @@ from stable_baselines3 import TD3
 from tbmsim.checkpoint import save_checkpoint
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
+from tbmsim.policies import best_rule
 
 torch.set_num_threads(1)
 
@@ -97,6 +100,20 @@ def models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         root / "idle",
         **_manifest_fields("idle", SiteConfig()),
     )
+    rule = best_rule(config=SMALL_SITE).name
+    for model_id, (mean, low, high) in HELD_OUT.items():
+        evaluation = {
+            "episodes": 100,
+            "best_rule": rule,
+            "paired_difference": {
+                "versus": rule, "mean": mean, "ci95_low": low, "ci95_high": high, "n": 100
+            },
+        }
+        save_checkpoint(
+            _fixed_plan_model(SMALL_N, {SMALL_N - 1: SMALL_N - 1}),
+            root / model_id,
+            **_manifest_fields(model_id, SMALL_SITE, evaluation=evaluation),
+        )
     (root / "DEFAULT").write_text("tiny-td3\n", encoding="utf-8")
     return root
 

@@ -16,7 +16,16 @@ from pydantic import ValidationError
 from app.core.config import DEFAULT_DATABASE_URL, Settings
 from app.main import create_app
 
-MODEL_IDS = ["idle", "small-crowded", "small-history", "small-idle", "small-replace", "tiny-td3"]
+MODEL_IDS = [
+    "idle",
+    "small-crowded",
+    "small-history",
+    "small-idle",
+    "small-replace",
+    "small-replace-better",
+    "small-replace-worse",
+    "tiny-td3",
+]
 
 
 def _copy_model(source: Path, target_root: Path, model_id: str, created_at: str | None = None):

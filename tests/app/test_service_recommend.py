@@ -161,6 +161,55 @@ def test_worse_than_rule_is_said(client):
     assert any("rule-based plan" in w and "more than this plan" in w for w in body["warnings"])
 
 
+def test_held_out_evidence_decides_where_the_plans_differ(client):
+    # Cutter 4 is at 0 and cutter 3 nearly worn: the rule renews both, the model only 4, which
+    # costs less on this stroke. A model that lost to the rule on held-out episodes does not get
+    # the benefit of that one-stroke reward.
+    life = [1.0, 1.0, 1.0, 0.01, 0.0]
+    plain = client.post("/recommend", json={"cutter_life": life, "model": "small-replace"}).json()
+    assert plain["replace"] == [4] and plain["baseline"]["replace"] == [3, 4]
+    assert plain["estimated_reward"] > plain["baseline"]["estimated_reward"]
+    assert plain["recommended_source"] == "model"  # no held-out evaluation: the stroke decides
+    worse = client.post(
+        "/recommend", json={"cutter_life": life, "model": "small-replace-worse"}
+    ).json()
+    assert worse["recommended_source"] == "baseline"
+    assert worse["warnings"] == [
+        "on 100 held-out episodes this model scored -0.50 [-0.60, -0.40] per episode against "
+        "urgency(horizon=50, urgency=4, span_bonus=25); where their plans differ the rule's is "
+        "advised"
+    ]
+    # Where both plans are the same there is nothing to choose and nothing to say.
+    life = [1.0, 1.0, 1.0, 1.0, 0.0]
+    same = client.post(
+        "/recommend", json={"cutter_life": life, "model": "small-replace-worse"}
+    ).json()
+    assert same["baseline"]["replace"] == same["replace"] == [4]
+    assert same["recommended_source"] == "model" and same["warnings"] == []
+
+
+def test_a_model_that_beat_the_rule_keeps_its_plan_against_one_stroke(client):
+    # Nothing is worn: the rule waits and scores more on this stroke, but this model beat the
+    # rule over whole held-out episodes; the one-stroke difference is said, not obeyed.
+    body = client.post(
+        "/recommend", json={"cutter_life": [1.0] * SMALL_N, "model": "small-replace-better"}
+    ).json()
+    assert body["baseline"]["estimated_reward"] > body["estimated_reward"]
+    assert body["recommended_source"] == "model"
+    (warning,) = body["warnings"]
+    assert "more than this plan's" in warning
+    assert "scored +0.30 [+0.10, +0.50] per episode" in warning
+    assert warning.endswith("this plan is advised")
+    # ... but an unsafe plan is never advised, whatever the held-out record says.
+    unsafe = client.post(
+        "/recommend",
+        json={"cutter_life": [1.0, 0.0, 1.0, 1.0, 1.0], "model": "small-replace-better",
+              "blocky_broken": [1]},
+    ).json()
+    assert unsafe["bearing_failure"] is True
+    assert unsafe["recommended_source"] == "baseline"
+
+
 def test_baseline_rule_sees_the_machines_last_stroke(client):
     # Two strokes of one machine, the idle model doing nothing: the rule must plan the second
     # as if it had seen the first (the wear forecast reads the last stroke's wear).
