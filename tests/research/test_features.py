@@ -88,3 +88,8 @@ def test_cli_trains_on_the_features_and_the_checkpoint_round_trips(tmp_path):
         np.testing.assert_array_equal(obs, observer(life))
         theirs, _ = model.predict(obs, deterministic=True)
         np.testing.assert_array_equal(policy(life), theirs)
+
+    from research.experiments.clone_errors import CATEGORIES, clone_errors
+
+    errors = clone_errors(tmp_path / "a" / "checkpoint", 1, settings)
+    assert errors["features"] == FEATURES and set(errors["cutters_per_episode"]) == set(CATEGORIES)

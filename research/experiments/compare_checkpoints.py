@@ -1,0 +1,70 @@
+"""Checkpoints against each other and the demonstrator on the same held-out seeds, paired.
+
+    python -m research.experiments.compare_checkpoints runs/features-seed-0/checkpoint \
+        runs/baseline-seed-0/checkpoint --episodes 100 --out research/results/features_paired.json
+
+Every checkpoint runs through the service's path (``trainer.evaluate.CheckpointPolicy``:
+``Checkpoint.observe`` then ``predict``) on ``TEST_SEED_BASE ..``; the report holds each one's
+mean, its paired difference to the urgency rule of ``--rule-settings`` and the paired
+difference of every checkpoint to the first one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from research.train import DEFAULT_RULE_SETTINGS, load_rule, summarise
+from tbmsim.checkpoint import load_checkpoint
+from tbmsim.evaluation import TEST_SEED_BASE, evaluate, paired_difference
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", type=Path, nargs="+")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--rule-settings", type=Path, default=DEFAULT_RULE_SETTINGS)
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    from trainer.evaluate import CheckpointPolicy
+
+    checkpoints = [load_checkpoint(p) for p in args.checkpoints]
+    config = checkpoints[0].site_config
+    rule = load_rule(config, args.rule_settings)
+    demonstrator = evaluate(rule, config, args.episodes, TEST_SEED_BASE)
+    results = [
+        evaluate(CheckpointPolicy(c), c.site_config, args.episodes, TEST_SEED_BASE)
+        for c in checkpoints
+    ]
+    report = {
+        "command": [
+            "python",
+            "-m",
+            "research.experiments.compare_checkpoints",
+            *(argv if argv is not None else sys.argv[1:]),
+        ],
+        "seeds": [TEST_SEED_BASE, args.episodes],
+        "demonstrator": summarise(demonstrator),
+        "checkpoints": [
+            {
+                "checkpoint": str(path),
+                "features": c.manifest.observation_features,
+                "agent": summarise(r),
+                "minus_demonstrator": paired_difference(r, demonstrator),
+                "minus_first": paired_difference(r, results[0]),
+            }
+            for path, c, r in zip(args.checkpoints, checkpoints, results, strict=True)
+        ],
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
