@@ -64,7 +64,14 @@ class Observer:
     mean wear), for one state ``(n,)`` or a batch ``(B, n)``. With the default features it
     returns the lives unchanged (float32), so earlier runs reproduce bit for bit."""
 
-    def __init__(self, config: SiteConfig, features: Sequence[str] = DEFAULT_FEATURES) -> None:
+    def __init__(
+        self,
+        config: SiteConfig,
+        features: Sequence[str] = DEFAULT_FEATURES,
+        rule: Callable[[np.ndarray], Plan] | None = None,
+    ) -> None:
+        """``rule``: the history-free rule behind ``rule_plan`` (the demonstrator's base rule,
+        saved in the checkpoint's ``feature_rule``)."""
         features = tuple(features)
         unknown = [f for f in features if f not in TRAINABLE_FEATURES]
         if unknown or not features or len(set(features)) != len(features):
@@ -74,6 +81,9 @@ class Observer:
         self.features = features
         self.n_cutters = config.n_cutters
         self.wear = site_mean_wear(config) if "strokes_left" in features else None
+        if "rule_plan" in features and rule is None:
+            raise ValueError("features: rule_plan needs the rule it is built from")
+        self.rule = rule if "rule_plan" in features else None
 
     @property
     def plain(self) -> bool:
@@ -92,7 +102,7 @@ class Observer:
     def __call__(self, life: np.ndarray) -> np.ndarray:
         if self.plain:
             return np.asarray(life, dtype=np.float32)
-        return build_observation(self.features, life, wear=self.wear)
+        return build_observation(self.features, life, wear=self.wear, rule=self.rule)
 
 
 class FeatureObservation(gym.ObservationWrapper):

@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     config, overrides = site_from_args(args)
     rule = load_rule(config, args.rule_settings)
     preset = td3_preset(args.net_arch)
-    observer = Observer(config, args.features)
+    observer = Observer(config, args.features, rule=rule)
     observe = None if observer.plain else observer
     model = make_td3(config, preset, args.seed, observer)
     actor_mu = model.actor.mu
@@ -230,7 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             *(argv if argv is not None else sys.argv[1:]),
         ],
     }
-    summary["checkpoint"] = save_tbmsim_checkpoint(model, args.out / "checkpoint", config, summary)
+    summary["checkpoint"] = save_tbmsim_checkpoint(
+        model, args.out / "checkpoint", config, summary, feature_rule=observer.rule
+    )
     if args.test_episodes:
         summary["test"] = held_out_comparison(model, config, rule, args.test_episodes, observe)
     (args.out / "curve.json").write_text(json.dumps(curve, indent=2) + "\n", encoding="utf-8")
@@ -239,8 +241,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dict) -> str | None:
-    """Save through ``tbmsim.checkpoint`` so the service can serve the clone."""
+def save_tbmsim_checkpoint(
+    model, folder: Path, config: SiteConfig, summary: dict, feature_rule=None
+) -> str | None:
+    """Save through ``tbmsim.checkpoint`` so the service can serve the clone; ``feature_rule``:
+    the rule behind the ``rule_plan`` feature, saved by kind and parameters."""
     from tbmsim.checkpoint import save_checkpoint
 
     preset = summary["preset"]
@@ -251,6 +256,11 @@ def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dic
         folder,
         model_id=f"bc-urgency-{'' if plain else 'features-'}{summary['seed']}",
         observation_features=features,
+        feature_rule=(
+            None
+            if feature_rule is None
+            else {"kind": feature_rule.kind, "params": _rule_params(feature_rule)}
+        ),
         net_arch=preset["net_arch"],
         critic_arch=preset["critic_arch"],
         activation=preset["activation"],
@@ -265,6 +275,12 @@ def save_tbmsim_checkpoint(model, folder: Path, config: SiteConfig, summary: dic
         command=summary["command"],
     )
     return str(checkpoint.path)
+
+
+def _rule_params(rule) -> dict:
+    """A rule's parameters as ``tbmsim.policies.make_rule`` takes them (the site's mean wear is
+    left out: the checkpoint rebuilds it from its own site)."""
+    return {k: v for k, v in rule.model_dump().items() if k != "wear"}
 
 
 def held_out_comparison(

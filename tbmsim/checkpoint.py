@@ -29,7 +29,14 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from torch import nn
 from torch.nn import functional as F
 
@@ -74,6 +81,9 @@ OBSERVATION_FEATURES: dict[str, str] = {
     "site (life / tbmsim.policies.mean_wear_per_stroke, 50 training geologies), divided by "
     f"{STROKES_LEFT_SCALE:g} strokes and clipped to [0, 1] (1: {STROKES_LEFT_SCALE:g} strokes "
     "or more)",
+    "rule_plan": "1 where the manifest's feature_rule (a tbmsim.policies rule, its kind and "
+    "parameters, for the manifest's site) acts on the cutter on this state (replaces it or moves "
+    "it away), else 0: the policy learns where to differ from that rule",
 }
 # The features that need the site's mean wear per stroke.
 _WEAR_FEATURES = frozenset({"strokes_left"})
@@ -82,6 +92,15 @@ _TARGET_PREFIXES = ("actor_target.", "critic_target.")
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and what is wrong."""
+
+
+class FeatureRule(BaseModel):
+    """A rule-based policy named by its kind and parameters (``tbmsim.policies.make_rule``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str = Field(min_length=1, max_length=64)
+    params: dict[str, float | int | bool] = Field(default_factory=dict)
 
 
 class Manifest(BaseModel):
@@ -103,6 +122,9 @@ class Manifest(BaseModel):
         "critic's weights are then meaningless and q_value() answers None.",
     )
     observation_features: list[str] = Field(default_factory=lambda: ["cutter_life"], min_length=1)
+    feature_rule: FeatureRule | None = Field(
+        None, description="The rule behind the rule_plan feature (required by it, else None)."
+    )
     observation_shape: list[int]
     action_shape: list[int]
     action_encoding: Literal["paper-flat"] = "paper-flat"
@@ -134,6 +156,15 @@ class Manifest(BaseModel):
         if len(set(features)) != len(features):
             raise ValueError("an observation feature is listed twice")
         return features
+
+    @model_validator(mode="after")
+    def _rule_for_rule_plan(self) -> Manifest:
+        uses = "rule_plan" in self.observation_features
+        if uses and self.feature_rule is None:
+            raise ValueError("feature_rule: the rule_plan feature needs the rule it is built from")
+        if not uses and self.feature_rule is not None:
+            raise ValueError("feature_rule: given, but no observation feature uses it")
+        return self
 
     @field_validator("net_arch", "critic_arch")
     @classmethod
@@ -167,13 +198,16 @@ def build_observation(
     *,
     wear: np.ndarray | None = None,
     previous_life_after: np.ndarray | None = None,
+    rule: Callable[[np.ndarray], Any] | None = None,
 ) -> np.ndarray:
     """The observation of ``features`` (see :data:`OBSERVATION_FEATURES`), float32.
 
     ``cutter_life`` is one state ``(n,)`` or a batch ``(B, n)``; the feature blocks are
     concatenated along the last axis. ``wear`` (the site's :func:`site_mean_wear`) is needed by
     ``strokes_left``; ``previous_life_after`` (same shape as ``cutter_life``, None at the start
-    of a drive) by ``wear_last_stroke``. No geology is drawn here: this runs per request.
+    of a drive) by ``wear_last_stroke``; ``rule`` (a history-free ``life -> Plan``, the
+    manifest's :func:`feature_rule`) by ``rule_plan``. No geology is drawn here: this runs per
+    request.
     """
     life = np.asarray(cutter_life, dtype=np.float64)
     blocks = []
@@ -204,9 +238,42 @@ def build_observation(
             with np.errstate(divide="ignore", invalid="ignore"):
                 left = np.where(per_stroke > 0, life / per_stroke, np.inf)
             blocks.append(np.clip(left / STROKES_LEFT_SCALE, 0.0, 1.0))
+        elif feature == "rule_plan":
+            if rule is None:
+                raise ValueError("rule_plan needs the rule it is built from")
+            blocks.append(_rule_acts(rule, life))
         else:
             raise ValueError(f"unknown observation feature {feature!r}")
     return np.concatenate(blocks, axis=-1).astype(np.float32)
+
+
+def _rule_acts(rule: Callable[[np.ndarray], Any], life: np.ndarray) -> np.ndarray:
+    """1 where ``rule``'s plan for each state acts on the cutter, for one state or a batch."""
+    states = life.reshape(-1, life.shape[-1])
+    acts = np.zeros(states.shape)
+    for row, state in zip(acts, states, strict=True):
+        acted = rule(state).acted_on
+        if acted:
+            row[list(acted)] = 1.0
+    return acts.reshape(life.shape)
+
+
+def feature_rule(manifest: Manifest, site: SiteConfig) -> Any:
+    """The rule of the manifest's ``feature_rule`` for its site (None without one); a kind or
+    parameter the rules do not know, or a rule that needs the last stroke, is a ValueError."""
+    if manifest.feature_rule is None:
+        return None
+    from tbmsim.policies import make_rule
+
+    try:
+        rule = make_rule(manifest.feature_rule.kind, site, **manifest.feature_rule.params)
+    except ValidationError as err:
+        raise ValueError(_format_errors(err)) from None
+    if rule.uses_history:
+        raise ValueError(
+            f"rule {rule.name} reads the last stroke; rule_plan needs one that does not"
+        )
+    return rule
 
 
 def _activation(name: str) -> nn.Module:
@@ -409,7 +476,14 @@ class Checkpoint:
                     f"previous_life_after: expected {self.n_cutters} values, got {before.shape[0]}"
                 )
         wear = self.mean_wear if _WEAR_FEATURES.intersection(features) else None
-        return build_observation(features, life, wear=wear, previous_life_after=before)
+        return build_observation(
+            features, life, wear=wear, previous_life_after=before, rule=self.feature_rule
+        )
+
+    @functools.cached_property
+    def feature_rule(self) -> Any:
+        """The rule behind ``rule_plan`` (None when the policy does not observe it)."""
+        return feature_rule(self.manifest, self.site_config)
 
     @functools.cached_property
     def mean_wear(self) -> np.ndarray:
@@ -569,7 +643,14 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         ) from None
     if _WEAR_FEATURES.intersection(manifest.observation_features):
         site_mean_wear(site)  # drawn now, so no request pays for the geologies
-    return Checkpoint(folder, manifest, site, n, weights, networks)
+    try:
+        rule = feature_rule(manifest, site)
+    except ValueError as err:
+        raise CheckpointError(f"{manifest_path}: feature_rule: {err}") from None
+    checkpoint = Checkpoint(folder, manifest, site, n, weights, networks)
+    if rule is not None:
+        checkpoint.__dict__["feature_rule"] = rule  # built once here, where errors are reported
+    return checkpoint
 
 
 def scan_models(models_dir: str | Path) -> tuple[dict[str, Checkpoint], dict[str, str]]:
