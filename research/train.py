@@ -242,7 +242,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def save_tbmsim_checkpoint(
-    model, folder: Path, config: SiteConfig, summary: dict, feature_rule=None
+    model,
+    folder: Path,
+    config: SiteConfig,
+    summary: dict,
+    feature_rule=None,
+    model_id: str | None = None,
 ) -> str | None:
     """Save through ``tbmsim.checkpoint`` so the service can serve the clone; ``feature_rule``:
     the rule behind the ``rule_plan`` feature, saved by kind and parameters."""
@@ -254,7 +259,7 @@ def save_tbmsim_checkpoint(
     checkpoint = save_checkpoint(
         model,
         folder,
-        model_id=f"bc-urgency-{'' if plain else 'features-'}{summary['seed']}",
+        model_id=model_id or f"bc-urgency-{'' if plain else 'features-'}{summary['seed']}",
         observation_features=features,
         feature_rule=(
             None
