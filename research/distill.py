@@ -3,6 +3,9 @@ actor that also observes where that rule acts (the ``rule_plan`` feature).
 
     python -m research.distill --seed 0 --demo-episodes 50 --dagger-rounds 2 \
         --test-episodes 100 --out runs/distill-0
+    python -m research.distill --expert rule --seed 0 --test-episodes 100 --out runs/clone-rp-0
+
+``--expert rule`` clones the rule itself instead (no rollouts; minutes instead of half an hour).
 
 Why: a clone that sees only the cutter lives stays about 0.45 per episode below the rule it
 imitates (docs/agent.md, sections 3 and 6); one that also sees the rule's plan reproduces it to
@@ -50,6 +53,7 @@ from tbmsim.evaluation import TRAIN_SEED_BASE, VALIDATION_SEED_BASE, evaluate
 from tbmsim.policies import UrgencyRule, best_rule
 
 DEFAULT_FEATURES = ("cutter_life", "rule_plan", "strokes_left")
+MODEL_PREFIX = {"rollout": "distill-rollout", "rule": "clone-rule-plan"}
 
 
 class RememberingExpert:
@@ -119,6 +123,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument(
+        "--expert",
+        choices=["rollout", "rule"],
+        default="rollout",
+        help="the demonstrator: the rollout policy, or the repo's best rule itself",
+    )
     p.add_argument("--features", nargs="+", default=list(DEFAULT_FEATURES))
     p.add_argument("--net-arch", type=int, nargs="+", default=[256, 256])
     p.add_argument("--demo-episodes", type=int, default=50, help="expert-driven episodes")
@@ -156,19 +166,22 @@ def main(argv: list[str] | None = None) -> int:
     base = best_rule(config=config)
     if not isinstance(base, UrgencyRule):
         raise SystemExit(f"the repo's best rule is {base.name}; the rollout policy needs urgency")
-    expert = RememberingExpert(
-        RolloutPolicy(
-            base,
-            config,
-            futures=args.futures,
-            horizon=args.horizon,
-            seed=args.seed,
-            terminal_price=args.terminal_price,
-            margin_se=args.margin_se,
-            horizons=args.horizons,
-            life_levels=args.life_levels,
+    if args.expert == "rule":
+        expert = base
+    else:
+        expert = RememberingExpert(
+            RolloutPolicy(
+                base,
+                config,
+                futures=args.futures,
+                horizon=args.horizon,
+                seed=args.seed,
+                terminal_price=args.terminal_price,
+                margin_se=args.margin_se,
+                horizons=args.horizons,
+                life_levels=args.life_levels,
+            )
         )
-    )
     try:
         observer = Observer(config, args.features, rule=base)
     except ValueError as err:
@@ -267,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         config,
         summary,
         feature_rule=base,
-        model_id=f"distill-rollout-{args.seed}",
+        model_id=f"{MODEL_PREFIX[args.expert]}-{args.seed}",
     )
     if args.test_episodes:
         summary["test"] = held_out_comparison(model, config, base, args.test_episodes, observe)

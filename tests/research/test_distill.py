@@ -74,3 +74,13 @@ def test_cli_distils_into_a_checkpoint_that_names_its_rule(tmp_path):
     assert checkpoint.feature_rule == rule
     other = load_checkpoint(tmp_path / "b" / "checkpoint")
     assert checkpoint.manifest.weights_sha256 == other.manifest.weights_sha256  # seeded
+
+
+def test_cli_clones_the_rule_itself_with_expert_rule(tmp_path):
+    from tbmsim.checkpoint import load_checkpoint
+
+    assert main([*TINY, "--expert", "rule", "--seed", "1", "--out", str(tmp_path / "r")]) == 0
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["demonstrator"] == summary["feature_rule"] == best_rule().name
+    checkpoint = load_checkpoint(tmp_path / "r" / "checkpoint")
+    assert checkpoint.model_id == "clone-rule-plan-1"
