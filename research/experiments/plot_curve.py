@@ -18,7 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from research.train import load_rule  # noqa: E402
 from tbmsim.config import SiteConfig  # noqa: E402
 from tbmsim.evaluation import evaluate  # noqa: E402
-from tbmsim.policies import ThresholdRule  # noqa: E402
+from tbmsim.policies import ThresholdRule, best_rule  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -26,6 +26,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("runs", type=Path, nargs="+")
     parser.add_argument("--out", type=Path, default=Path("docs/learning_curve.png"))
     parser.add_argument("--rule-settings", type=Path, default=Path("research/results/rules.json"))
+    parser.add_argument(
+        "--best-rule",
+        action="store_true",
+        help="reference the repo's best rule (research.distill's demonstrator) instead of the "
+        "--rule-settings urgency rule",
+    )
+    parser.add_argument(
+        "--title", default="Behaviour cloning + DAgger of the urgency rule (research.train)"
+    )
     args = parser.parse_args(argv)
     summaries = [json.loads((r / "summary.json").read_text()) for r in args.runs]
     curves = [json.loads((r / "curve.json").read_text()) for r in args.runs]
@@ -33,13 +42,17 @@ def main(argv: list[str] | None = None) -> None:
     first, count = summaries[0]["validation_seeds"]
     references = {
         "threshold rule": evaluate(ThresholdRule(), config, count, first).reward.mean,
-        "urgency rule (demonstrator)": evaluate(
-            load_rule(config, args.rule_settings), config, count, first
-        ).reward.mean,
     }
+    if args.best_rule:
+        rule = best_rule(config=config)
+        references[f"{rule.name} (best rule)"] = evaluate(rule, config, count, first).reward.mean
+    else:
+        references["urgency rule (demonstrator)"] = evaluate(
+            load_rule(config, args.rule_settings), config, count, first
+        ).reward.mean
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for summary, curve in zip(summaries, curves, strict=True):
-        label = f"seed {summary['seed']}"
+    for run, curve in zip(args.runs, curves, strict=True):
+        label = run.name
         axes[0].plot(
             [p["wall_s"] / 60 for p in curve], [p["validation"] for p in curve], "o-", label=label
         )
@@ -55,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
     axes[1].set_xlabel("environment strokes")
     axes[0].set_ylabel(f"mean validation reward ({count} episodes)")
     axes[1].legend(fontsize=8, loc="lower right")
-    fig.suptitle("Behaviour cloning + DAgger of the urgency rule (research.train)")
+    fig.suptitle(args.title)
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
