@@ -27,8 +27,10 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import gymnasium as gym
 import numpy as np
 import torch
+from gymnasium import spaces
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -43,7 +45,6 @@ from torch.nn import functional as F
 from tbmsim.config import ConfigError, SiteConfig, build_config
 
 if TYPE_CHECKING:
-    import gymnasium as gym
     from stable_baselines3.common.base_class import BaseAlgorithm
 
 __all__ = [
@@ -61,6 +62,7 @@ __all__ = [
     "scan_models",
     "site_mean_wear",
     "write_manifest",
+    "CheckpointObservation",
 ]
 
 MANIFEST_FILE = "manifest.json"
@@ -775,6 +777,26 @@ def save_checkpoint(model: BaseAlgorithm, folder: str | Path, **fields: Any) -> 
     return load_checkpoint(folder)
 
 
+class CheckpointObservation(gym.ObservationWrapper):
+    """The cutter-changing env observed as a checkpoint observes a request
+    (:meth:`Checkpoint.observe`), for checkpoints whose features need no history."""
+
+    def __init__(self, env: gym.Env, checkpoint: Checkpoint) -> None:
+        if "wear_last_stroke" in checkpoint.manifest.observation_features:
+            raise ValueError(
+                f"{checkpoint.model_id}: wear_last_stroke needs the life after the last plan, "
+                "which an observation wrapper does not see"
+            )
+        super().__init__(env)
+        self.checkpoint = checkpoint
+        self.observation_space = spaces.Box(
+            0.0, 1.0, (checkpoint.observation_size,), dtype=np.float32
+        )
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return self.checkpoint.observe(observation)
+
+
 def rebuild_sb3_model(
     checkpoint: Checkpoint, env: gym.Env, *, seed: int | None = None, **algorithm_overrides: Any
 ) -> BaseAlgorithm:
@@ -782,9 +804,18 @@ def rebuild_sb3_model(
 
     Built from the manifest's preset (``trainer.presets.Preset``) and loaded strictly; the
     target networks start as copies of the online ones. Optimiser state, the replay buffer and
-    SAC's entropy coefficient are not part of a checkpoint and start afresh.
+    SAC's entropy coefficient are not part of a checkpoint and start afresh. An env that
+    observes the bare cutter lives is wrapped in :class:`CheckpointObservation` when the
+    checkpoint observes more (history-free features only).
     """
     from trainer.presets import PresetError, build_preset
+
+    plain = (checkpoint.n_cutters,)
+    if env.observation_space.shape == plain and checkpoint.observation_size != plain[0]:
+        try:
+            env = CheckpointObservation(env, checkpoint)
+        except ValueError as err:
+            raise CheckpointError(str(err)) from None
 
     try:
         preset = build_preset(checkpoint.manifest.preset, what="manifest preset")

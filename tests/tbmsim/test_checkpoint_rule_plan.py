@@ -106,7 +106,7 @@ def _save(site: SiteConfig, folder, feature_rule=RULE):
         net_arch=[8],
         activation="relu",
         site_config=site.model_dump(),
-        preset={"algorithm": "TD3"},
+        preset={"algorithm": "TD3", "net_arch": [8], "activation": "relu", "buffer_size": 100},
         preset_name="tiny",
         seeds=[5],
         timesteps=0,
@@ -154,3 +154,18 @@ def test_a_rule_that_cannot_be_built_is_refused_at_load(site, tmp_path, rule, me
     with pytest.raises(CheckpointError, match="feature_rule") as err:
         load_checkpoint(tmp_path / "m")
     assert message in str(err.value)
+
+
+def test_sb3_is_rebuilt_on_the_checkpoints_own_observation(site, tmp_path):
+    from tbmsim.checkpoint import CheckpointObservation, rebuild_sb3_model
+
+    model, env, _ = _save(site, tmp_path / "m")
+    checkpoint = load_checkpoint(tmp_path / "m")
+    # Handed the bare env (the lives only), it is wrapped to observe what the checkpoint does.
+    rebuilt = rebuild_sb3_model(checkpoint, CutterChangingEnv(config=site))
+    assert isinstance(rebuilt.get_env().envs[0].env, CheckpointObservation)
+    life = np.array([1.0, 0.0, 0.4, 1.0, 0.002])
+    obs = checkpoint.observe(life)
+    ours, _ = rebuilt.predict(obs, deterministic=True)
+    theirs, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(ours, theirs)
