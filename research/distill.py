@@ -6,6 +6,9 @@ actor that also observes where that rule acts (the ``rule_plan`` feature).
     python -m research.distill --expert rule --seed 0 --test-episodes 100 --out runs/clone-rp-0
 
 ``--expert rule`` clones the rule itself instead (no rollouts; minutes instead of half an hour).
+``--cutter-life`` / ``--bearing-check-mode`` train for another setting, with ``--rule-settings``
+naming the urgency rule tuned for it (``research.experiments.tune_rules`` JSON); without it the
+repo's best rule is used.
 
 Why: a clone that sees only the cutter lives stays about 0.45 per episode below the rule it
 imitates (docs/agent.md, sections 3 and 6); one that also sees the rule's plan reproduces it to
@@ -46,7 +49,13 @@ from research.agent import (
     td3_preset,
 )
 from research.improve import RolloutPolicy
-from research.train import SEEDS_PER_RUN, held_out_comparison, save_tbmsim_checkpoint
+from research.train import (
+    SEEDS_PER_RUN,
+    held_out_comparison,
+    load_rule,
+    save_tbmsim_checkpoint,
+    site_from_args,
+)
 from tbmsim.actions import Plan
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import TRAIN_SEED_BASE, VALIDATION_SEED_BASE, evaluate
@@ -146,6 +155,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--horizons", type=float, nargs="*", default=[25, 50, 100, 200])
     p.add_argument("--life-levels", type=float, nargs="*", default=[0.5])
     p.add_argument("--workers", type=int, default=2, help="labelling processes")
+    p.add_argument(
+        "--rule-settings",
+        type=Path,
+        default=None,
+        help="an urgency rule tuned for this setting (research.experiments.tune_rules JSON) "
+        "instead of the repo's best rule",
+    )
+    p.add_argument("--cutter-life", type=float, default=None)
+    p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
     p.add_argument("--val-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=0, help="held-out episodes at the end")
     args = p.parse_args(argv)
@@ -162,8 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    config = SiteConfig()
-    base = best_rule(config=config)
+    config, overrides = site_from_args(args)
+    base = load_rule(config, args.rule_settings) if args.rule_settings else best_rule(config=config)
     if not isinstance(base, UrgencyRule):
         raise SystemExit(f"the repo's best rule is {base.name}; the rollout policy needs urgency")
     if args.expert == "rule":
@@ -257,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "timesteps": steps,
         "wall_s": clock(),
-        "site_overrides": {},
+        "site_overrides": overrides,
         "demonstrator": expert.name,
         "feature_rule": base.name,
         "features": list(observer.features),

@@ -84,3 +84,19 @@ def test_cli_clones_the_rule_itself_with_expert_rule(tmp_path):
     assert summary["demonstrator"] == summary["feature_rule"] == best_rule().name
     checkpoint = load_checkpoint(tmp_path / "r" / "checkpoint")
     assert checkpoint.model_id == "clone-rule-plan-1"
+
+
+def test_cli_trains_for_another_setting_with_its_own_rule(tmp_path):
+    from tbmsim.checkpoint import load_checkpoint
+
+    settings = tmp_path / "rules.json"
+    params = {"horizon": 5.0, "urgency": 2.0, "span_bonus": 3.0}
+    settings.write_text(json.dumps({"tuning": {"params": params}}))
+    args = [*TINY, "--expert", "rule", "--cutter-life", "40000", "--bearing-check-mode", "code"]
+    assert main([*args, "--rule-settings", str(settings), "--out", str(tmp_path / "s")]) == 0
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["site_overrides"] == {"cutter_life": 40000.0, "bearing_check_mode": "code"}
+    checkpoint = load_checkpoint(tmp_path / "s" / "checkpoint")
+    assert checkpoint.site_config.cutter_life == 40000.0
+    assert checkpoint.manifest.feature_rule.params == params
+    assert checkpoint.feature_rule.name == summary["feature_rule"]
