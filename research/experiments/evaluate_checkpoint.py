@@ -28,7 +28,8 @@ class _CheckpointPolicy:
         pass
 
     def __call__(self, observation):
-        return self.checkpoint.predict(observation)
+        # Through the checkpoint's own observation (its features), as the service asks it.
+        return self.checkpoint.predict(self.checkpoint.observe(observation))
 
 
 def main(argv: list[str] | None = None) -> None:
