@@ -26,6 +26,7 @@ import copy
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from torch.nn import functional as F
 
 from research.agent import (
     ActorPolicy,
+    Observer,
     actor_logits,
     decision_targets,
     evaluate_actor,
@@ -90,10 +92,14 @@ def collect_transitions(
     seeds: list[int],
     rng: np.random.Generator,
     explore: float,
+    observe: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[Transitions, np.ndarray]:
     """Episodes in lockstep, driven by the actor with candidate-plan exploration at entries.
-    Returns the transitions and each episode's reward."""
+    Returns the transitions (observations through ``observe``, the checkpoint's features, when
+    given) and each episode's reward."""
     n = config.n_cutters
+    if observe is None:
+        observe = _lives
     wear = np.asarray(rule.wear)
     envs = [CutterChangingEnv(config=config) for _ in seeds]
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
@@ -101,8 +107,9 @@ def collect_transitions(
     parts: dict[str, list] = {k: [] for k in ("obs", "action", "reward", "next_obs", "entry")}
     plans = []
     for _ in range(config.strokes_per_episode):
+        seen = observe(obs)
         with torch.inference_mode():
-            actions = actor_mu(torch.as_tensor(obs, dtype=torch.float32)).numpy().copy()
+            actions = actor_mu(torch.as_tensor(seen, dtype=torch.float32)).numpy().copy()
         entry = np.zeros(len(envs), dtype=bool)
         rewards = np.zeros(len(envs))
         nxt = []
@@ -119,10 +126,10 @@ def collect_transitions(
             nxt.append(o)
         next_obs = np.stack(nxt)
         for key, value in (
-            ("obs", obs),
+            ("obs", seen),
             ("action", actions),
             ("reward", rewards),
-            ("next_obs", next_obs),
+            ("next_obs", observe(next_obs)),
             ("entry", entry),
         ):
             parts[key].append(value.copy())
@@ -137,6 +144,10 @@ def collect_transitions(
         entry=np.concatenate(parts["entry"]),
     )
     return data, totals
+
+
+def _lives(lives: np.ndarray) -> np.ndarray:
+    return np.asarray(lives, dtype=np.float32)
 
 
 def _minibatch(data: Transitions, rng: np.random.Generator, size: int, entry_fraction: float):
@@ -245,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = load_checkpoint(args.checkpoint)
     config = checkpoint.site_config
     rule = best_rule(config=config)
+    # A checkpoint observing more than the lives (e.g. models/clone-rule-plan-0) is fed its own
+    # features, built as the service builds them; rebuild_sb3_model wraps the env likewise.
+    observer = Observer(
+        config, checkpoint.manifest.observation_features, rule=checkpoint.feature_rule
+    )
+    observe = None if observer.plain else observer
     model = rebuild_sb3_model(checkpoint, CutterChangingEnv(config=config), seed=args.seed)
     _set_lr(model.actor.optimizer, args.actor_lr)
     _set_lr(model.critic.optimizer, args.critic_lr)
@@ -254,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     curve: list[dict] = []
 
     def record(phase: str, **extra) -> float:
-        value = evaluate_actor(model.actor.mu, config, val_seeds)
+        value = evaluate_actor(model.actor.mu, config, val_seeds, observe)
         curve.append(
             {"phase": phase, "wall_s": time.monotonic() - start, "validation": value, **extra}
         )
@@ -265,7 +282,9 @@ def main(argv: list[str] | None = None) -> int:
         nonlocal next_seed
         seeds = list(range(next_seed, next_seed + count))
         next_seed += count
-        return collect_transitions(model.actor.mu, rule, config, seeds, rng, args.explore)
+        return collect_transitions(
+            model.actor.mu, rule, config, seeds, rng, args.explore, observe
+        )
 
     clone_actor = copy.deepcopy(model.actor.mu)
     before = record("clone")
@@ -302,8 +321,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     after = curve[-1]["validation"]
     # Paired on the validation seeds through tbmsim's own episode loop, as the trainer evaluates.
-    tuned = evaluate(ActorPolicy(model.actor.mu), config, len(val_seeds), seed=val_seeds[0])
-    clone = evaluate(ActorPolicy(clone_actor), config, len(val_seeds), seed=val_seeds[0])
+    tuned = evaluate(
+        ActorPolicy(model.actor.mu, observe=observe), config, len(val_seeds), seed=val_seeds[0]
+    )
+    clone = evaluate(
+        ActorPolicy(clone_actor, observe=observe), config, len(val_seeds), seed=val_seeds[0]
+    )
     demonstrator = evaluate(rule, config, len(val_seeds), seed=val_seeds[0])
     args.out.mkdir(parents=True, exist_ok=True)
     model.save(args.out / "model.zip", exclude=["replay_buffer"])

@@ -109,3 +109,23 @@ def test_cli_fine_tunes_a_clone_reproducibly(tmp_path):
     assert a["validation_after"] == b["validation_after"]
     assert a["tuned_minus_rule"]["n"] == 2
     assert (tmp_path / "a" / "model.zip").is_file()
+
+
+def test_cli_fine_tunes_a_feature_clone_through_its_own_observation(tmp_path):
+    from research.distill import main as distill
+
+    tiny = [
+        *("--expert", "rule", "--demo-episodes", "1", "--dagger-rounds", "0"),
+        *("--grad-steps", "10", "--batch-size", "64", "--val-episodes", "1", "--net-arch", "16"),
+    ]
+    assert distill([*tiny, "--out", str(tmp_path / "clone")]) == 0
+    argv = [
+        *("--checkpoint", str(tmp_path / "clone" / "checkpoint"), "--prefill-episodes", "1"),
+        *("--episodes-per-round", "1", "--critic-pretrain-steps", "5", "--steps-per-round", "4"),
+        *("--max-rounds", "1", "--val-episodes", "2", "--batch-size", "32"),
+        *("--out", str(tmp_path / "tuned")),
+    ]
+    assert main(argv) == 0
+    summary = json.loads((tmp_path / "tuned" / "summary.json").read_text())
+    assert summary["rounds"] == 1 and summary["transitions"] == 2000
+    assert summary["tuned_minus_rule"]["n"] == 2
