@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from manifest_support import manifest_fields
 
 from tbmsim.checkpoint import (
     OBSERVATION_FEATURES,
@@ -65,28 +66,9 @@ def test_strokes_left_needs_the_wear_of_every_cutter():
 
 
 def test_the_manifest_accepts_the_features_once_each():
-    Manifest.model_validate(_manifest_fields(FEATURES))
+    Manifest.model_validate(manifest_fields(FEATURES))
     with pytest.raises(ValueError, match="listed twice"):
-        Manifest.model_validate(_manifest_fields(["cutter_broken", "cutter_broken"]))
-
-
-def _manifest_fields(features: list[str]) -> dict:
-    return {
-        "model_id": "m",
-        "algorithm": "TD3",
-        "net_arch": [8],
-        "activation": "relu",
-        "observation_features": features,
-        "observation_shape": [5 * len(features)],
-        "action_shape": [25],
-        "site_config": {},
-        "preset": {},
-        "preset_name": "p",
-        "seeds": [0],
-        "timesteps": 0,
-        "created_at": "2026-01-01T00:00:00Z",
-        "weights_sha256": "0" * 64,
-    }
+        Manifest.model_validate(manifest_fields(["cutter_broken", "cutter_broken"]))
 
 
 class _Observed(gym.ObservationWrapper):

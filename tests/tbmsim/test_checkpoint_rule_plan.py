@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from manifest_support import manifest_fields
 
 from tbmsim.checkpoint import (
     CheckpointError,
@@ -51,34 +52,15 @@ def test_rule_plan_marks_what_the_rule_acts_on():
         build_observation(FEATURES, life)
 
 
-def _fields(features, **extra) -> dict:
-    return {
-        "model_id": "m",
-        "algorithm": "TD3",
-        "net_arch": [8],
-        "activation": "relu",
-        "observation_features": features,
-        "observation_shape": [5 * len(features)],
-        "action_shape": [25],
-        "site_config": {},
-        "preset": {},
-        "preset_name": "p",
-        "seeds": [0],
-        "timesteps": 0,
-        "created_at": "2026-01-01T00:00:00Z",
-        "weights_sha256": "0" * 64,
-        **extra,
-    }
-
-
 def test_the_manifest_needs_the_rule_exactly_when_the_feature_is_used():
-    Manifest.model_validate(_fields(FEATURES, feature_rule=RULE))
+    Manifest.model_validate(manifest_fields(FEATURES, feature_rule=RULE))
     with pytest.raises(ValueError, match="feature_rule: the rule_plan feature needs"):
-        Manifest.model_validate(_fields(FEATURES))
+        Manifest.model_validate(manifest_fields(FEATURES))
     with pytest.raises(ValueError, match="feature_rule: given, but no observation feature"):
-        Manifest.model_validate(_fields(["cutter_life"], feature_rule=RULE))
+        Manifest.model_validate(manifest_fields(["cutter_life"], feature_rule=RULE))
     with pytest.raises(ValueError, match="params"):
-        Manifest.model_validate(_fields(FEATURES, feature_rule={"kind": "urgency", "params": []}))
+        bad = {"kind": "urgency", "params": []}
+        Manifest.model_validate(manifest_fields(FEATURES, feature_rule=bad))
 
 
 class _RuleObserved(gym.ObservationWrapper):

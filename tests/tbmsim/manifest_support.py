@@ -1,0 +1,26 @@
+"""A minimal valid manifest for the 5-cutter site, for the checkpoint feature tests.
+
+A module of its own, not a conftest import (see tests/app/app_support.py for why)."""
+
+from __future__ import annotations
+
+
+def manifest_fields(features: list[str], **extra) -> dict:
+    """Manifest fields of a 5-cutter TD3 checkpoint observing ``features``."""
+    return {
+        "model_id": "m",
+        "algorithm": "TD3",
+        "net_arch": [8],
+        "activation": "relu",
+        "observation_features": features,
+        "observation_shape": [5 * len(features)],
+        "action_shape": [25],
+        "site_config": {},
+        "preset": {},
+        "preset_name": "p",
+        "seeds": [0],
+        "timesteps": 0,
+        "created_at": "2026-01-01T00:00:00Z",
+        "weights_sha256": "0" * 64,
+        **extra,
+    }
