@@ -128,6 +128,17 @@ def collect_parallel(
     return data, np.concatenate([totals for _, totals in results])
 
 
+def _setting_tags(overrides: dict) -> list[str]:
+    """Model-id parts for a non-default setting, so that one models/ folder can hold a
+    checkpoint per setting (``clone-rule-plan-life40k-0``)."""
+    tags = []
+    if "cutter_life" in overrides:
+        tags.append(f"life{overrides['cutter_life'] / 1000:g}k")
+    if overrides.get("bearing_check_mode") == "code":
+        tags.append("codebearing")
+    return tags
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, default=0)
@@ -298,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         config,
         summary,
         feature_rule=base,
-        model_id=f"{MODEL_PREFIX[args.expert]}-{args.seed}",
+        model_id="-".join([MODEL_PREFIX[args.expert], *_setting_tags(overrides), str(args.seed)]),
     )
     if args.test_episodes:
         summary["test"] = held_out_comparison(model, config, base, args.test_episodes, observe)

@@ -100,3 +100,4 @@ def test_cli_trains_for_another_setting_with_its_own_rule(tmp_path):
     assert checkpoint.site_config.cutter_life == 40000.0
     assert checkpoint.manifest.feature_rule.params == params
     assert checkpoint.feature_rule.name == summary["feature_rule"]
+    assert checkpoint.model_id == "clone-rule-plan-life40k-codebearing-0"
