@@ -14,6 +14,7 @@ import copy
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -431,6 +432,15 @@ def sync_targets(model) -> None:
 
 def snapshot(module: nn.Module) -> dict[str, torch.Tensor]:
     return copy.deepcopy(module.state_dict())
+
+
+def keep_best(model, best_actor: dict[str, torch.Tensor], out: Path) -> None:
+    """End of a cloning run: the best round's actor back into the TD3 object, its targets
+    synced, and the SB3 model saved (without a replay buffer) as ``out/model.zip``."""
+    model.actor.mu.load_state_dict(best_actor)
+    sync_targets(model)
+    out.mkdir(parents=True, exist_ok=True)
+    model.save(out / "model.zip", exclude=["replay_buffer"])
 
 
 class Clock:

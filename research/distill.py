@@ -43,9 +43,9 @@ from research.agent import (
     evaluate_actor,
     fit,
     init_zero_detectors,
+    keep_best,
     make_td3,
     snapshot,
-    sync_targets,
     td3_preset,
 )
 from research.improve import RolloutPolicy
@@ -277,11 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         value = record("dagger", loss, float(totals.mean()))
         if value > best_value:
             best_value, best_state, best_steps = value, snapshot(actor_mu), steps
-    actor_mu.load_state_dict(best_state)
-    sync_targets(model)
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    model.save(args.out / "model.zip", exclude=["replay_buffer"])
+    keep_best(model, best_state, args.out)
     summary: dict = {
         "seed": args.seed,
         "timesteps": steps,
