@@ -62,7 +62,7 @@ from tbmsim.evaluation import TRAIN_SEED_BASE, VALIDATION_SEED_BASE, evaluate
 from tbmsim.policies import UrgencyRule, best_rule
 
 DEFAULT_FEATURES = ("cutter_life", "rule_plan", "strokes_left")
-MODEL_PREFIX = {"rollout": "distill-rollout", "rule": "clone-rule-plan"}
+MODEL_PREFIX = {"rollout": "distill-rollout", "rule": "clone-rule-plan", "critic": "distill-critic"}
 
 
 class RememberingExpert:
@@ -145,10 +145,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument(
         "--expert",
-        choices=["rollout", "rule"],
+        choices=["rollout", "rule", "critic"],
         default="rollout",
-        help="the demonstrator: the rollout policy, or the repo's best rule itself",
+        help="the demonstrator: the rollout policy, the repo's best rule itself, or the rule "
+        "choosing its entries' plans by a research.candidate_critic critic (--critic)",
     )
+    p.add_argument("--critic", type=Path, default=None, help="a research.candidate_critic run")
+    p.add_argument("--critic-margin", type=float, default=0.01)
     p.add_argument("--features", nargs="+", default=list(DEFAULT_FEATURES))
     p.add_argument("--net-arch", type=int, nargs="+", default=[256, 256])
     p.add_argument("--demo-episodes", type=int, default=50, help="expert-driven episodes")
@@ -197,6 +200,15 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"the repo's best rule is {base.name}; the rollout policy needs urgency")
     if args.expert == "rule":
         expert = base
+    elif args.expert == "critic":
+        from research.candidate_critic import CriticPolicy, load_critic
+
+        if overrides or args.rule_settings:
+            raise SystemExit("--expert critic: the candidate critic is for the default site")
+        if args.critic is None:
+            raise SystemExit("--expert critic needs --critic DIR (a research.candidate_critic run)")
+        critic, families = load_critic(args.critic)
+        expert = CriticPolicy(critic, families, args.critic_margin)
     else:
         expert = RememberingExpert(
             RolloutPolicy(

@@ -1,0 +1,251 @@
+"""A critic over the rollout policy's candidate plans: regress each candidate's rollout advantage
+over the rule's own plan from the state, then act on the regression instead of on one state's
+noisy rollouts.
+
+    python -m research.candidate_critic --episodes 60 --futures 64 --out runs/critic-0
+
+Why: the rollout policy (``research.improve.RolloutPolicy``) beats the rule by about 0.16 per
+episode on validation seeds, but its per-state winners are noisy (128 sampled futures decide),
+and an actor distilled from them lands below the rule (docs/agent.md, section 7). A regression
+of the advantages across many states averages that noise; the policy here enters as the rule
+does and, at each entry, takes the candidate with the highest predicted advantage when it
+exceeds ``--margin``, else the rule's plan. Labels: rule-driven episodes on training seeds, every
+entry stroke's candidates scored on ``--futures`` sampled futures (the rollout policy's own
+scoring); validation on the validation seeds, paired against the rule.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from research.improve import RolloutPolicy, candidate_plans
+from tbmsim.actions import Plan
+from tbmsim.checkpoint import build_observation, site_mean_wear
+from tbmsim.config import SiteConfig
+from tbmsim.env import CutterChangingEnv
+from tbmsim.evaluation import (
+    TEST_SEED_BASE,
+    TRAIN_SEED_BASE,
+    VALIDATION_SEED_BASE,
+    evaluate,
+    paired_difference,
+)
+from tbmsim.policies import best_rule
+
+# The candidate families of research.improve.candidate_plans with the settings used here.
+HORIZONS = (25, 50, 100, 200)
+SPAN_HORIZONS = (100, 300)
+LIFE_LEVELS = (0.5,)
+FEATURES = ("cutter_life", "rule_plan", "strokes_left")
+CRITIC_SEED_BASE = TRAIN_SEED_BASE + 7_000_000
+
+
+def family_names() -> list[str]:
+    return (
+        ["broken"]
+        + [f"fails<{h:g}" for h in HORIZONS]
+        + [f"span fails<{h:g}" for h in SPAN_HORIZONS]
+        + [f"life<{level:g}" for level in LIFE_LEVELS]
+    )
+
+
+def _state_features(life: np.ndarray, rule, wear: np.ndarray) -> np.ndarray:
+    return build_observation(FEATURES, life, wear=wear, rule=rule)
+
+
+def _label_episode(args: tuple[int, int, int]) -> list[tuple[np.ndarray, str, float]]:
+    """(state features, candidate family, mean advantage over the rule's plan) of every
+    non-rule candidate at every entry stroke of one rule-driven episode."""
+    seed, futures, horizon = args
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    wear = site_mean_wear(config)
+    scorer = RolloutPolicy(
+        rule,
+        config,
+        futures=futures,
+        horizon=horizon,
+        seed=seed,
+        terminal_price=1.0,
+        horizons=HORIZONS,
+        span_horizons=SPAN_HORIZONS,
+        life_levels=LIFE_LEVELS,
+    )
+    env = CutterChangingEnv(config=config)
+    life, _ = env.reset(seed=seed)
+    rows = []
+    for _ in range(config.strokes_per_episode):
+        state = np.asarray(life, dtype=np.float64)
+        if state.min() <= 0.0:
+            candidates, returns = scorer.values(state)
+            advantage = (returns - returns[0]).mean(axis=1)
+            features = _state_features(state, rule, wear)
+            for candidate, value in zip(candidates[1:], advantage[1:], strict=True):
+                rows.append((features, candidate.name, float(value)))
+        life, *_ = env.step_plan(rule(state))
+    return rows
+
+
+class CandidateCritic(nn.Module):
+    """Predicted advantage of each candidate family over the rule's plan, from the state."""
+
+    def __init__(self, in_size: int, families: int, hidden: int = 128) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(in_size, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, families),
+        )
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)
+
+
+def fit_critic(rows, families: list[str], steps: int, seed: int) -> CandidateCritic:
+    torch.manual_seed(seed)
+    index = {name: k for k, name in enumerate(families)}
+    x = torch.as_tensor(np.stack([r[0] for r in rows]), dtype=torch.float32)
+    family = torch.as_tensor([index[r[1]] for r in rows])
+    y = torch.as_tensor([r[2] for r in rows], dtype=torch.float32)
+    critic = CandidateCritic(x.shape[1], len(families))
+    optimizer = torch.optim.Adam(critic.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(steps):
+        batch = torch.randint(len(y), (256,), generator=generator)
+        predicted = critic(x[batch]).gather(1, family[batch, None])[:, 0]
+        loss = nn.functional.mse_loss(predicted, y[batch])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return critic
+
+
+class CriticPolicy:
+    """The rule, with each entry's plan chosen by the candidate critic."""
+
+    def __init__(self, critic: CandidateCritic, families: list[str], margin: float) -> None:
+        self.config = SiteConfig()
+        self.rule = best_rule(config=self.config)
+        self.wear = site_mean_wear(self.config)
+        self.critic = critic
+        self.index = {name: k for k, name in enumerate(families)}
+        self.margin = margin
+        self.name = f"critic-over-candidates(margin={margin:g})"
+        self.overruled = 0
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, observation: np.ndarray) -> Plan:
+        life = np.asarray(observation, dtype=np.float64)
+        plan = self.rule(life)
+        if life.min() > 0.0:
+            return plan
+        candidates = candidate_plans(
+            life, plan, np.asarray(self.rule.wear), HORIZONS, SPAN_HORIZONS, LIFE_LEVELS
+        )
+        if len(candidates) == 1:
+            return plan
+        features = torch.as_tensor(_state_features(life, self.rule, self.wear))[None]
+        with torch.inference_mode():
+            predicted = self.critic(features)[0].numpy()
+        values = [predicted[self.index[c.name]] for c in candidates[1:]]
+        best = int(np.argmax(values))
+        if values[best] > self.margin:
+            self.overruled += 1
+            return candidates[1 + best].plan
+        return plan
+
+
+def load_critic(folder: Path) -> tuple[CandidateCritic, list[str]]:
+    """A critic saved by :func:`main` (weights only, ``torch.load(weights_only=True)``)."""
+    summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    families = list(summary["families"])
+    critic = CandidateCritic(len(FEATURES) * SiteConfig().n_cutters, len(families))
+    critic.load_state_dict(torch.load(folder / "critic.pt", weights_only=True))
+    critic.eval()
+    return critic, families
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=60, help="rule-driven labelling episodes")
+    p.add_argument("--futures", type=int, default=64)
+    p.add_argument("--horizon", type=int, default=100)
+    p.add_argument("--steps", type=int, default=4000, help="critic gradient steps")
+    p.add_argument("--margins", type=float, nargs="+", default=[0.0, 0.01, 0.02])
+    p.add_argument("--val-episodes", type=int, default=20)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--test-margin",
+        type=float,
+        default=None,
+        help="with --test-episodes: the margin (chosen on validation) to test on held-out seeds",
+    )
+    p.add_argument("--test-episodes", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    start = time.monotonic()
+    seeds = range(CRITIC_SEED_BASE + args.seed * 10_000, CRITIC_SEED_BASE + args.seed * 10_000
+                  + args.episodes)
+    jobs = [(s, args.futures, args.horizon) for s in seeds]
+    with multiprocessing.get_context("fork").Pool(args.workers) as pool:
+        rows = [row for episode in pool.map(_label_episode, jobs) for row in episode]
+    labelled = time.monotonic() - start
+    families = family_names()
+    critic = fit_critic(rows, families, args.steps, args.seed)
+    config = SiteConfig()
+    rule = evaluate(best_rule(config=config), config, args.val_episodes, VALIDATION_SEED_BASE)
+    results = {}
+    for margin in args.margins:
+        policy = CriticPolicy(critic, families, margin)
+        result = evaluate(policy, config, args.val_episodes, VALIDATION_SEED_BASE)
+        results[f"{margin:g}"] = {
+            "mean": float(result.reward.mean),
+            "minus_rule": paired_difference(result, rule),
+            "overruled_per_episode": policy.overruled / args.val_episodes,
+        }
+        print(json.dumps({"margin": margin, **results[f"{margin:g}"]}), flush=True)
+    args.out.mkdir(parents=True, exist_ok=True)
+    torch.save(critic.state_dict(), args.out / "critic.pt")
+    test = None
+    if args.test_episodes and args.test_margin is not None:
+        policy = CriticPolicy(critic, families, args.test_margin)
+        ours = evaluate(policy, config, args.test_episodes, TEST_SEED_BASE)
+        theirs = evaluate(best_rule(config=config), config, args.test_episodes, TEST_SEED_BASE)
+        test = {
+            "margin": args.test_margin,
+            "mean": float(ours.reward.mean),
+            "rule_mean": float(theirs.reward.mean),
+            "minus_rule": paired_difference(ours, theirs),
+            "overruled_per_episode": policy.overruled / args.test_episodes,
+        }
+        print(json.dumps({"test": test}), flush=True)
+    summary = {
+        "command": ["python", "-m", "research.candidate_critic", *(argv or sys.argv[1:])],
+        "labelled_candidates": len(rows),
+        "labelling_s": labelled,
+        "wall_s": time.monotonic() - start,
+        "rule_validation": float(rule.reward.mean),
+        "validation_seeds": [VALIDATION_SEED_BASE, args.val_episodes],
+        "by_margin": results,
+        "families": families,
+        "critic": "critic.pt",
+        "test": test,
+    }
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
