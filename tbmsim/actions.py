@@ -201,15 +201,15 @@ def encode(plan: Plan, n_cutters: int) -> np.ndarray:
 
 def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:
     """Apply per-cutter targets from the outermost cutter inwards to a copy of ``state``."""
-    new_state, replaced, sources, _, wrong = apply_targets_fast(state, targets)
+    new_state, replaced, sources, _, wrong, _ = apply_targets_fast(state, targets)
     return PlanOutcome(new_state, replaced, sources, wrong)
 
 
 def apply_targets_fast(
     original: np.ndarray, targets: np.ndarray
-) -> tuple[np.ndarray, list[int], list[int], list[int], list[int]]:
+) -> tuple[np.ndarray, list[int], list[int], list[int], list[int], list[int]]:
     """:func:`apply_targets` without the result object: ``(state after, replaced, inward-moved
-    sources, their targets, wrongly moved sources)``, each list ascending."""
+    sources, their targets, wrongly moved sources, all move sources)``, each list ascending."""
     original = np.ascontiguousarray(original, dtype=np.float64)
     targets = np.ascontiguousarray(targets, dtype=np.int64)
     n = original.shape[0]
@@ -218,7 +218,7 @@ def apply_targets_fast(
     after = np.empty(n)
     record = np.empty(5 * n, dtype=np.int64)
     counts = _apply_targets_kernel(targets, original, after, record)
-    return (after, *_record_lists(record, n, counts)[:4])
+    return (after, *_record_lists(record, n, counts))
 
 
 def decode_and_apply(
@@ -226,7 +226,7 @@ def decode_and_apply(
 ) -> tuple[np.ndarray, list[int], list[int], list[int], list[int], list[int]]:
     """``apply_targets_fast(state, decode_targets(action, n))`` in one compiled pass, for the
     environment's step: no intermediate targets array, no Python loop over the rows. Returns
-    the same five values and, sixth, the sources of all moves (inward and wrong, ascending)."""
+    the same six values."""
     flat = np.ascontiguousarray(_float_action(action))
     n = state.shape[0]
     if flat.shape[0] != n * n:

@@ -138,11 +138,9 @@ class CutterChangingEnv(gym.Env[np.ndarray, np.ndarray]):
     def step_plan(self, plan: Plan) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Step with a :class:`Plan` instead of an action vector (same semantics)."""
         self._check_running()
-        state, replaced, inward, destinations, wrong = apply_targets_fast(
-            self.state, plan.to_targets(self.n_cutters)
+        return self._finish_stroke(
+            *apply_targets_fast(self.state, plan.to_targets(self.n_cutters))
         )
-        moved = sorted(inward + wrong) if wrong else inward
-        return self._finish_stroke(state, replaced, inward, destinations, wrong, moved)
 
     def _check_running(self) -> None:
         if self.geology is None:

@@ -7,6 +7,7 @@ from tbmsim.actions import (
     PlanError,
     apply_plan,
     apply_targets,
+    apply_targets_fast,
     decode,
     decode_targets,
     encode,
@@ -134,6 +135,7 @@ def test_apply_targets_matches_sequential_application_on_random_plans():
         assert out.replaced == [i for i in range(n) if targets[i] == i]
         assert out.moved_inward == [i for i in range(n) if 0 <= targets[i] < i]
         assert out.moved_wrong == [i for i in range(n) if targets[i] > i]
+        assert apply_targets_fast(state, targets)[5] == out.moved  # what step_plan rewards
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 31, 32, 33, 41, 64])
