@@ -42,6 +42,7 @@ from pydantic import (
 from torch import nn
 from torch.nn import functional as F
 
+from tbmsim.candidates import CandidateCritic, CriticRule, family_names
 from tbmsim.config import ConfigError, SiteConfig, build_config
 
 if TYPE_CHECKING:
@@ -86,9 +87,15 @@ OBSERVATION_FEATURES: dict[str, str] = {
     "rule_plan": "1 where the manifest's feature_rule (a tbmsim.policies rule, its kind and "
     "parameters, for the manifest's site) acts on the cutter on this state (replaces it or moves "
     "it away), else 0: the policy learns where to differ from that rule",
+    "critic_plan": "1 where the manifest's feature_critic (feature_rule with each entry's plan "
+    "chosen among candidate plans by a small learned critic, tbmsim.candidates.CriticRule; "
+    "its weights in the checkpoint folder) acts on the cutter on this state, else 0",
 }
 # The features that need the site's mean wear per stroke.
-_WEAR_FEATURES = frozenset({"strokes_left"})
+_WEAR_FEATURES = frozenset({"strokes_left", "critic_plan"})
+# The features built from the manifest's feature_rule.
+_RULE_FEATURES = frozenset({"rule_plan", "critic_plan"})
+_FILE_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"
 _TARGET_PREFIXES = ("actor_target.", "critic_target.")
 
 
@@ -103,6 +110,58 @@ class FeatureRule(BaseModel):
 
     kind: str = Field(min_length=1, max_length=64)
     params: dict[str, float | int | bool] = Field(default_factory=dict)
+
+
+class FeatureCritic(BaseModel):
+    """The candidate critic behind the ``critic_plan`` feature (``tbmsim.candidates``): its
+    weights file in the checkpoint folder and what it was trained on. Its base rule is the
+    manifest's ``feature_rule``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    weights_file: str = Field(pattern=_FILE_PATTERN, max_length=128)
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    input_features: list[str] = Field(
+        min_length=1, description="The observation blocks the critic reads (history-free)."
+    )
+    families: list[str] = Field(
+        min_length=1, description="Candidate families, one critic output each, in order."
+    )
+    hidden: int = Field(ge=1, le=4096, description="Width of the critic's two hidden layers.")
+    margin: float = Field(
+        ge=0.0, allow_inf_nan=False, description="Predicted gain a candidate needs to win."
+    )
+    horizons: list[float] = Field(default_factory=list)
+    span_horizons: list[float] = Field(default_factory=list)
+    life_levels: list[float] = Field(default_factory=list)
+
+    @field_validator("input_features")
+    @classmethod
+    def _history_free_inputs(cls, features: list[str]) -> list[str]:
+        allowed = [f for f in OBSERVATION_FEATURES if f not in ("wear_last_stroke", "critic_plan")]
+        for name in features:
+            if name not in allowed:
+                raise ValueError(f"{name!r} cannot feed the critic; allowed: {', '.join(allowed)}")
+        if len(set(features)) != len(features):
+            raise ValueError("an input feature is listed twice")
+        return features
+
+    @field_validator("horizons", "span_horizons", "life_levels")
+    @classmethod
+    def _finite_levels(cls, values: list[float]) -> list[float]:
+        if not all(np.isfinite(v) and v > 0 for v in values):
+            raise ValueError("each value must be a finite number above 0")
+        return values
+
+    @model_validator(mode="after")
+    def _families_of_candidates(self) -> FeatureCritic:
+        expected = family_names(self.horizons, self.span_horizons, self.life_levels)
+        if self.families != expected:
+            raise ValueError(
+                f"families {self.families} do not match the candidates of these horizons and "
+                f"levels {expected}"
+            )
+        return self
 
 
 class Manifest(BaseModel):
@@ -125,7 +184,12 @@ class Manifest(BaseModel):
     )
     observation_features: list[str] = Field(default_factory=lambda: ["cutter_life"], min_length=1)
     feature_rule: FeatureRule | None = Field(
-        None, description="The rule behind the rule_plan feature (required by it, else None)."
+        None,
+        description="The rule behind the rule_plan and critic_plan features (required by them, "
+        "else None).",
+    )
+    feature_critic: FeatureCritic | None = Field(
+        None, description="The critic behind the critic_plan feature (required by it, else None)."
     )
     observation_shape: list[int]
     action_shape: list[int]
@@ -143,7 +207,7 @@ class Manifest(BaseModel):
     parent_model_id: str | None = None
     feedback_rows: int = Field(0, ge=0)
     command: list[str] = Field(default_factory=list)
-    weights_file: str = Field("policy.pt", pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+    weights_file: str = Field("policy.pt", pattern=_FILE_PATTERN)
     weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
 
     @field_validator("observation_features")
@@ -161,11 +225,21 @@ class Manifest(BaseModel):
 
     @model_validator(mode="after")
     def _rule_for_rule_plan(self) -> Manifest:
-        uses = "rule_plan" in self.observation_features
-        if uses and self.feature_rule is None:
-            raise ValueError("feature_rule: the rule_plan feature needs the rule it is built from")
-        if not uses and self.feature_rule is not None:
+        users = [f for f in self.observation_features if f in _RULE_FEATURES]
+        if users and self.feature_rule is None:
+            raise ValueError(
+                f"feature_rule: the {users[0]} feature needs the rule it is built from"
+            )
+        if not users and self.feature_rule is not None:
             raise ValueError("feature_rule: given, but no observation feature uses it")
+        uses_critic = "critic_plan" in self.observation_features
+        if uses_critic and self.feature_critic is None:
+            raise ValueError("feature_critic: the critic_plan feature needs the critic behind it")
+        if not uses_critic and self.feature_critic is not None:
+            raise ValueError("feature_critic: given, but no observation feature uses it")
+        critic = self.feature_critic
+        if critic is not None and critic.weights_file == self.weights_file:
+            raise ValueError("feature_critic.weights_file: must differ from weights_file")
         return self
 
     @field_validator("net_arch", "critic_arch")
@@ -201,6 +275,7 @@ def build_observation(
     wear: np.ndarray | None = None,
     previous_life_after: np.ndarray | None = None,
     rule: Callable[[np.ndarray], Any] | None = None,
+    critic: Callable[[np.ndarray], Any] | None = None,
 ) -> np.ndarray:
     """The observation of ``features`` (see :data:`OBSERVATION_FEATURES`), float32.
 
@@ -208,8 +283,9 @@ def build_observation(
     concatenated along the last axis. ``wear`` (the site's :func:`site_mean_wear`) is needed by
     ``strokes_left``; ``previous_life_after`` (same shape as ``cutter_life``, None at the start
     of a drive) by ``wear_last_stroke``; ``rule`` (a history-free ``life -> Plan``, the
-    manifest's :func:`feature_rule`) by ``rule_plan``. No geology is drawn here: this runs per
-    request.
+    manifest's :func:`feature_rule`) by ``rule_plan``; ``critic`` (the manifest's
+    :class:`~tbmsim.candidates.CriticRule`) by ``critic_plan``. No geology is drawn here: this
+    runs per request.
     """
     life = np.asarray(cutter_life, dtype=np.float64)
     blocks = []
@@ -244,6 +320,10 @@ def build_observation(
             if rule is None:
                 raise ValueError("rule_plan needs the rule it is built from")
             blocks.append(_rule_acts(rule, life))
+        elif feature == "critic_plan":
+            if critic is None:
+                raise ValueError("critic_plan needs the critic it is built from")
+            blocks.append(_rule_acts(critic, life))
         else:
             raise ValueError(f"unknown observation feature {feature!r}")
     return np.concatenate(blocks, axis=-1).astype(np.float32)
@@ -273,9 +353,45 @@ def feature_rule(manifest: Manifest, site: SiteConfig) -> Any:
         raise ValueError(_format_errors(err)) from None
     if rule.uses_history:
         raise ValueError(
-            f"rule {rule.name} reads the last stroke; rule_plan needs one that does not"
+            f"rule {rule.name} reads the last stroke; rule_plan and critic_plan need one that "
+            "does not"
         )
     return rule
+
+
+def critic_rule(
+    critic: FeatureCritic,
+    weights: dict[str, torch.Tensor],
+    rule: Callable[[np.ndarray], Any],
+    site: SiteConfig,
+) -> CriticRule:
+    """The :class:`~tbmsim.candidates.CriticRule` of a manifest's ``feature_critic`` over its
+    ``feature_rule``, from the critic's (already loaded) weights; a ValueError when they do not
+    fit."""
+    n = site.n_cutters
+    network = CandidateCritic(n * len(critic.input_features), len(critic.families), critic.hidden)
+    try:
+        network.load_state_dict(weights, strict=True)
+    except RuntimeError as err:
+        raise ValueError(str(err).strip().splitlines()[0]) from None
+    wear = site_mean_wear(site)
+    inputs = tuple(critic.input_features)
+
+    def critic_inputs(life: np.ndarray) -> np.ndarray:
+        return build_observation(inputs, life, wear=wear, rule=rule)
+
+    return CriticRule(
+        rule,
+        network,
+        critic.families,
+        margin=critic.margin,
+        wear=wear,
+        input_features=inputs,
+        critic_inputs=critic_inputs,
+        horizons=critic.horizons,
+        span_horizons=critic.span_horizons,
+        life_levels=critic.life_levels,
+    )
 
 
 def _activation(name: str) -> nn.Module:
@@ -479,13 +595,24 @@ class Checkpoint:
                 )
         wear = self.mean_wear if _WEAR_FEATURES.intersection(features) else None
         return build_observation(
-            features, life, wear=wear, previous_life_after=before, rule=self.feature_rule
+            features,
+            life,
+            wear=wear,
+            previous_life_after=before,
+            rule=self.feature_rule,
+            critic=self.feature_critic,
         )
 
     @functools.cached_property
     def feature_rule(self) -> Any:
         """The rule behind ``rule_plan`` (None when the policy does not observe it)."""
         return feature_rule(self.manifest, self.site_config)
+
+    @functools.cached_property
+    def feature_critic(self) -> CriticRule | None:
+        """The rule-with-critic behind ``critic_plan`` (None when the policy does not observe
+        it)."""
+        return _load_feature_critic(self.path, self.manifest, self.site_config, self.feature_rule)
 
     @functools.cached_property
     def mean_wear(self) -> np.ndarray:
@@ -613,26 +740,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             f"(the paper's flat encoding needs [{n * n}])"
         )
     weights_path = folder / manifest.weights_file
-    if not weights_path.is_file():
-        raise CheckpointError(f"{weights_path}: no such file")
-    actual = _sha256(weights_path)
-    if actual != manifest.weights_sha256:
-        raise CheckpointError(
-            f"{weights_path}: sha256 {actual} does not match the manifest's "
-            f"{manifest.weights_sha256}"
-        )
-    try:
-        weights = torch.load(weights_path, weights_only=True, map_location="cpu")
-    except Exception as err:  # noqa: BLE001 - any failure to read is one kind of error here
-        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(
-            f"{weights_path}: not a plain tensor file (refused by torch.load weights_only): "
-            f"{first_line}"
-        ) from None
-    if not isinstance(weights, dict) or not all(
-        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()
-    ):
-        raise CheckpointError(f"{weights_path}: expected a mapping of names to tensors")
+    weights = _load_tensors(weights_path, manifest.weights_sha256)
     weights = {
         k: v.detach().to(torch.float32) if v.is_floating_point() else v for k, v in weights.items()
     }
@@ -652,7 +760,48 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     checkpoint = Checkpoint(folder, manifest, site, n, weights, networks)
     if rule is not None:
         checkpoint.__dict__["feature_rule"] = rule  # built once here, where errors are reported
+    if manifest.feature_critic is not None:
+        checkpoint.__dict__["feature_critic"] = _load_feature_critic(folder, manifest, site, rule)
     return checkpoint
+
+
+def _load_tensors(path: Path, sha256: str) -> dict[str, torch.Tensor]:
+    """A plain tensor file whose SHA-256 is ``sha256``, read with ``weights_only``; any other
+    file is a :class:`CheckpointError` naming it."""
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such file")
+    actual = _sha256(path)
+    if actual != sha256:
+        raise CheckpointError(f"{path}: sha256 {actual} does not match the manifest's {sha256}")
+    try:
+        tensors = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - any failure to read is one kind of error here
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(
+            f"{path}: not a plain tensor file (refused by torch.load weights_only): {first_line}"
+        ) from None
+    if not isinstance(tensors, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in tensors.items()
+    ):
+        raise CheckpointError(f"{path}: expected a mapping of names to tensors")
+    return tensors
+
+
+def _load_feature_critic(
+    folder: Path, manifest: Manifest, site: SiteConfig, rule: Any
+) -> CriticRule | None:
+    critic = manifest.feature_critic
+    if critic is None:
+        return None
+    path = folder / critic.weights_file
+    weights = _load_tensors(path, critic.weights_sha256)
+    weights = {k: v.detach().to(torch.float32) for k, v in weights.items()}
+    try:
+        return critic_rule(critic, weights, rule, site)
+    except ValueError as err:
+        raise CheckpointError(
+            f"{path}: critic weights do not match the manifest's feature_critic: {err}"
+        ) from None
 
 
 def scan_models(models_dir: str | Path) -> tuple[dict[str, Checkpoint], dict[str, str]]:
@@ -738,25 +887,50 @@ def policy_weights(model: BaseAlgorithm) -> dict[str, torch.Tensor]:
     }
 
 
-def save_checkpoint(model: BaseAlgorithm, folder: str | Path, **fields: Any) -> Checkpoint:
+def _save_tensors(tensors: dict[str, torch.Tensor], path: Path) -> str:
+    """Write a tensor file atomically; its SHA-256."""
+    fd, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(fd)
+    try:
+        torch.save(tensors, temp_name)
+        os.chmod(temp_name, 0o644)
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    return _sha256(path)
+
+
+def save_checkpoint(
+    model: BaseAlgorithm,
+    folder: str | Path,
+    *,
+    critic: CriticRule | None = None,
+    **fields: Any,
+) -> Checkpoint:
     """Save an SB3 model's policy and its manifest into ``folder``; return it reloaded.
 
     ``fields`` are :class:`Manifest` fields; ``algorithm``, the shapes, ``weights_sha256``,
     ``library_versions``, ``git_commit`` and ``created_at`` are filled in when not given.
+    ``critic``: the rule-with-critic behind the ``critic_plan`` feature; its network's weights
+    go to ``critic.pt`` beside the policy's and its parameters to the manifest's
+    ``feature_critic``.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     weights_file = fields.get("weights_file", "policy.pt")
     weights_path = folder / weights_file
-    fd, temp_name = tempfile.mkstemp(dir=folder, prefix=f".{weights_file}.")
-    os.close(fd)
-    try:
-        torch.save(policy_weights(model), temp_name)
-        os.chmod(temp_name, 0o644)
-        os.replace(temp_name, weights_path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+    _save_tensors(policy_weights(model), weights_path)
+    if critic is not None:
+        critic_state = {
+            key: value.detach().cpu().clone().contiguous()
+            for key, value in critic.critic.state_dict().items()
+        }
+        fields["feature_critic"] = {
+            "weights_file": "critic.pt",
+            "weights_sha256": _save_tensors(critic_state, folder / "critic.pt"),
+            **critic.describe(),
+        }
     values: dict[str, Any] = {
         "algorithm": type(model).__name__,
         "observation_shape": [int(s) for s in model.observation_space.shape],

@@ -1,0 +1,202 @@
+"""Candidate plans for a cutterhead entry, and a learned critic that picks among them.
+
+At a stroke where a rule enters the cutterhead, :func:`candidate_plans` lists a few distinct
+replacement plans: the rule's own first, then families such as "renew the cutters at 0 and every
+cutter that mean wear would wear out within 50 strokes". A :class:`CandidateCritic` is a small
+network that predicts, from the state, how much each family's plan would gain over the rule's
+own plan (regressed on rollout advantages by ``research.candidate_critic``). A
+:class:`CriticRule` is the rule with each entry's plan chosen by such a critic: a history-free
+``life -> Plan`` policy that a checkpoint rebuilds from its manifest (``feature_critic``) to
+give the actor its ``critic_plan`` observation feature.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from tbmsim.actions import Plan
+
+__all__ = [
+    "Candidate",
+    "CandidateCritic",
+    "CriticRule",
+    "candidate_plans",
+    "family_names",
+]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A plan to score, with the name of the family it comes from."""
+
+    name: str
+    plan: Plan
+
+
+def family_names(
+    horizons: Sequence[float], span_horizons: Sequence[float], life_levels: Sequence[float]
+) -> list[str]:
+    """The names of :func:`candidate_plans`' families after the rule's own, in order."""
+    return (
+        ["broken"]
+        + [f"fails<{h:g}" for h in horizons]
+        + [f"span fails<{h:g}" for h in span_horizons]
+        + [f"life<{level:g}" for level in life_levels]
+    )
+
+
+def candidate_plans(
+    life: np.ndarray,
+    rule_plan: Plan,
+    wear: np.ndarray,
+    horizons: Sequence[float] = (10, 25, 50, 100, 200),
+    span_horizons: Sequence[float] = (100, 300),
+    life_levels: Sequence[float] = (0.3, 0.5),
+) -> list[Candidate]:
+    """Distinct plans for an entry: the rule's first, then renew the cutters at 0 alone, with
+    every cutter failing within h strokes at mean wear (``horizons``), with those failing within
+    h that lie inside the span the entry covers anyway (``span_horizons``: they add only the
+    small replacement penalty), and with every cutter below a life level (``life_levels``).
+    A family whose plan equals an earlier one is left out. Moves are not offered: a move costs
+    beta (0.65) of a cutter's weight against alpha (0.1) for a replacement and has never paid
+    in this site."""
+    life = np.asarray(life, dtype=np.float64)
+    zero = life <= 0.0
+    with np.errstate(divide="ignore"):
+        strokes_left = np.where(zero, 0.0, life / np.asarray(wear, dtype=np.float64))
+    lo, hi = np.flatnonzero(zero)[[0, -1]] if zero.any() else (0, len(life) - 1)
+    inside = np.zeros(len(life), dtype=bool)
+    inside[lo : hi + 1] = True
+    masks: list[tuple[str, np.ndarray]] = [("broken", zero)]
+    masks += [(f"fails<{h:g}", zero | (strokes_left < h)) for h in horizons]
+    masks += [(f"span fails<{h:g}", zero | (inside & (strokes_left < h))) for h in span_horizons]
+    masks += [(f"life<{level:g}", zero | (life < level)) for level in life_levels]
+    out = [Candidate("rule", rule_plan)]
+    seen = {rule_plan.replace}
+    for name, mask in masks:
+        plan = Plan(tuple(np.flatnonzero(mask).tolist()))
+        if plan.replace not in seen:
+            seen.add(plan.replace)
+            out.append(Candidate(name, plan))
+    return out
+
+
+class CandidateCritic(nn.Module):
+    """Predicted advantage of each candidate family over the rule's plan, from the state."""
+
+    def __init__(self, in_size: int, families: int, hidden: int = 128) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(in_size, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, families),
+        )
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net(features)
+
+
+class CriticRule:
+    """A rule with each of its entries' plans chosen by a :class:`CandidateCritic`.
+
+    Outside entry strokes (no cutter at 0) it does what the rule does. At an entry it lists the
+    candidates, asks the critic for each non-rule family's predicted advantage and takes the
+    best one when it exceeds ``margin`` (per episode reward), else the rule's own plan. It reads
+    the state alone, never the last stroke, so a request without history gets the same plan as
+    one with it.
+    """
+
+    uses_history: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        rule: Callable[[np.ndarray], Plan],
+        critic: CandidateCritic,
+        families: Sequence[str],
+        *,
+        margin: float,
+        wear: np.ndarray,
+        input_features: Sequence[str],
+        critic_inputs: Callable[[np.ndarray], np.ndarray],
+        horizons: Sequence[float],
+        span_horizons: Sequence[float],
+        life_levels: Sequence[float],
+    ) -> None:
+        """``critic_inputs``: the state's critic input vector (float32), the observation blocks
+        ``input_features`` it was trained on; ``wear``: the site's mean wear per stroke per
+        cutter (for the candidates)."""
+        expected = family_names(horizons, span_horizons, life_levels)
+        if list(families) != expected:
+            raise ValueError(f"families {list(families)} do not match the candidates {expected}")
+        self.rule = rule
+        self.critic = critic.eval()
+        self.families = list(families)
+        self.index = {name: k for k, name in enumerate(self.families)}
+        self.margin = float(margin)
+        self.wear = np.asarray(wear, dtype=np.float64)
+        self.input_features = tuple(input_features)
+        self.critic_inputs = critic_inputs
+        self.horizons = tuple(horizons)
+        self.span_horizons = tuple(span_horizons)
+        self.life_levels = tuple(life_levels)
+        self.overruled = 0
+
+    @property
+    def name(self) -> str:
+        rule = getattr(self.rule, "name", "rule")
+        return f"critic-over-candidates({rule}, margin={self.margin:g})"
+
+    def reset(self) -> None:
+        pass
+
+    def remember(self, life_after_last_plan: np.ndarray) -> None:
+        """History-free: nothing to remember (the rules' interface)."""
+
+    def scored_candidates(self, life: np.ndarray) -> list[tuple[Candidate, float]]:
+        """Every candidate of an entry state with its predicted advantage (the rule's: 0)."""
+        life = np.asarray(life, dtype=np.float64)
+        candidates = candidate_plans(
+            life, self.rule(life), self.wear, self.horizons, self.span_horizons, self.life_levels
+        )
+        if len(candidates) == 1:
+            return [(candidates[0], 0.0)]
+        inputs = torch.as_tensor(np.asarray(self.critic_inputs(life), dtype=np.float32))[None]
+        with torch.inference_mode():
+            predicted = self.critic(inputs)[0].numpy()
+        return [(candidates[0], 0.0)] + [
+            (c, float(predicted[self.index[c.name]])) for c in candidates[1:]
+        ]
+
+    def __call__(self, observation: np.ndarray) -> Plan:
+        life = np.asarray(observation, dtype=np.float64)
+        if life.min() > 0.0:
+            return self.rule(life)
+        scored = self.scored_candidates(life)
+        if len(scored) == 1:
+            return scored[0][0].plan
+        values = [value for _, value in scored[1:]]
+        best = int(np.argmax(values))
+        if values[best] > self.margin:
+            self.overruled += 1
+            return scored[1 + best][0].plan
+        return scored[0][0].plan
+
+    def describe(self) -> dict[str, Any]:
+        """The parameters a manifest's ``feature_critic`` records (besides the weights file)."""
+        return {
+            "input_features": list(self.input_features),
+            "families": list(self.families),
+            "hidden": int(self.critic.net[0].out_features),
+            "margin": self.margin,
+            "horizons": [float(h) for h in self.horizons],
+            "span_horizons": [float(h) for h in self.span_horizons],
+            "life_levels": [float(level) for level in self.life_levels],
+        }
