@@ -70,9 +70,12 @@ class Observer:
         config: SiteConfig,
         features: Sequence[str] = DEFAULT_FEATURES,
         rule: Callable[[np.ndarray], Plan] | None = None,
+        critic: Callable[[np.ndarray], Plan] | None = None,
     ) -> None:
         """``rule``: the history-free rule behind ``rule_plan`` (the demonstrator's base rule,
-        saved in the checkpoint's ``feature_rule``)."""
+        saved in the checkpoint's ``feature_rule``); ``critic``: the
+        ``tbmsim.candidates.CriticRule`` behind ``critic_plan`` (over that rule, saved in the
+        checkpoint's ``feature_critic``)."""
         features = tuple(features)
         unknown = [f for f in features if f not in TRAINABLE_FEATURES]
         if unknown or not features or len(set(features)) != len(features):
@@ -85,6 +88,9 @@ class Observer:
         if "rule_plan" in features and rule is None:
             raise ValueError("features: rule_plan needs the rule it is built from")
         self.rule = rule if "rule_plan" in features else None
+        if "critic_plan" in features and critic is None:
+            raise ValueError("features: critic_plan needs the critic it is built from")
+        self.critic = critic if "critic_plan" in features else None
 
     @property
     def plain(self) -> bool:
@@ -103,7 +109,9 @@ class Observer:
     def __call__(self, life: np.ndarray) -> np.ndarray:
         if self.plain:
             return np.asarray(life, dtype=np.float32)
-        return build_observation(self.features, life, wear=self.wear, rule=self.rule)
+        return build_observation(
+            self.features, life, wear=self.wear, rule=self.rule, critic=self.critic
+        )
 
 
 class FeatureObservation(gym.ObservationWrapper):

@@ -27,8 +27,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from research.improve import RolloutPolicy, candidate_plans
-from tbmsim.actions import Plan
+from research.improve import RolloutPolicy
+from tbmsim.candidates import CandidateCritic, CriticRule
+from tbmsim.candidates import family_names as candidate_families
 from tbmsim.checkpoint import build_observation, site_mean_wear
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
@@ -41,7 +42,7 @@ from tbmsim.evaluation import (
 )
 from tbmsim.policies import best_rule
 
-# The candidate families of research.improve.candidate_plans with the settings used here.
+# The candidate families of tbmsim.candidates.candidate_plans with the settings used here.
 HORIZONS = (25, 50, 100, 200)
 SPAN_HORIZONS = (100, 300)
 LIFE_LEVELS = (0.5,)
@@ -50,12 +51,7 @@ CRITIC_SEED_BASE = TRAIN_SEED_BASE + 7_000_000
 
 
 def family_names() -> list[str]:
-    return (
-        ["broken"]
-        + [f"fails<{h:g}" for h in HORIZONS]
-        + [f"span fails<{h:g}" for h in SPAN_HORIZONS]
-        + [f"life<{level:g}" for level in LIFE_LEVELS]
-    )
+    return candidate_families(HORIZONS, SPAN_HORIZONS, LIFE_LEVELS)
 
 
 def _state_features(life: np.ndarray, rule, wear: np.ndarray) -> np.ndarray:
@@ -95,20 +91,6 @@ def _label_episode(args: tuple[int, int, int]) -> list[tuple[np.ndarray, str, fl
     return rows
 
 
-class CandidateCritic(nn.Module):
-    """Predicted advantage of each candidate family over the rule's plan, from the state."""
-
-    def __init__(self, in_size: int, families: int, hidden: int = 128) -> None:
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(in_size, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-            nn.Linear(hidden, families),
-        )
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.net(features)
-
-
 def fit_critic(rows, families: list[str], steps: int, seed: int) -> CandidateCritic:
     torch.manual_seed(seed)
     index = {name: k for k, name in enumerate(families)}
@@ -128,41 +110,23 @@ def fit_critic(rows, families: list[str], steps: int, seed: int) -> CandidateCri
     return critic
 
 
-class CriticPolicy:
-    """The rule, with each entry's plan chosen by the candidate critic."""
-
-    def __init__(self, critic: CandidateCritic, families: list[str], margin: float) -> None:
-        self.config = SiteConfig()
-        self.rule = best_rule(config=self.config)
-        self.wear = site_mean_wear(self.config)
-        self.critic = critic
-        self.index = {name: k for k, name in enumerate(families)}
-        self.margin = margin
-        self.name = f"critic-over-candidates(margin={margin:g})"
-        self.overruled = 0
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, observation: np.ndarray) -> Plan:
-        life = np.asarray(observation, dtype=np.float64)
-        plan = self.rule(life)
-        if life.min() > 0.0:
-            return plan
-        candidates = candidate_plans(
-            life, plan, np.asarray(self.rule.wear), HORIZONS, SPAN_HORIZONS, LIFE_LEVELS
-        )
-        if len(candidates) == 1:
-            return plan
-        features = torch.as_tensor(_state_features(life, self.rule, self.wear))[None]
-        with torch.inference_mode():
-            predicted = self.critic(features)[0].numpy()
-        values = [predicted[self.index[c.name]] for c in candidates[1:]]
-        best = int(np.argmax(values))
-        if values[best] > self.margin:
-            self.overruled += 1
-            return candidates[1 + best].plan
-        return plan
+def critic_policy(critic: CandidateCritic, families: list[str], margin: float) -> CriticRule:
+    """The best rule of the default site, with each entry's plan chosen by ``critic``."""
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    wear = site_mean_wear(config)
+    return CriticRule(
+        rule,
+        critic,
+        families,
+        margin=margin,
+        wear=wear,
+        input_features=FEATURES,
+        critic_inputs=lambda life: _state_features(life, rule, wear),
+        horizons=HORIZONS,
+        span_horizons=SPAN_HORIZONS,
+        life_levels=LIFE_LEVELS,
+    )
 
 
 def load_critic(folder: Path) -> tuple[CandidateCritic, list[str]]:
@@ -208,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     rule = evaluate(best_rule(config=config), config, args.val_episodes, VALIDATION_SEED_BASE)
     results = {}
     for margin in args.margins:
-        policy = CriticPolicy(critic, families, margin)
+        policy = critic_policy(critic, families, margin)
         result = evaluate(policy, config, args.val_episodes, VALIDATION_SEED_BASE)
         results[f"{margin:g}"] = {
             "mean": float(result.reward.mean),
@@ -220,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.save(critic.state_dict(), args.out / "critic.pt")
     test = None
     if args.test_episodes and args.test_margin is not None:
-        policy = CriticPolicy(critic, families, args.test_margin)
+        policy = critic_policy(critic, families, args.test_margin)
         ours = evaluate(policy, config, args.test_episodes, TEST_SEED_BASE)
         theirs = evaluate(best_rule(config=config), config, args.test_episodes, TEST_SEED_BASE)
         test = {

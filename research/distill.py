@@ -128,6 +128,11 @@ def collect_parallel(
     return data, np.concatenate([totals for _, totals in results])
 
 
+def _model_prefix(args: argparse.Namespace) -> str:
+    # An actor shown the critic's plan is a different model from one distilled without it.
+    return "critic-plan" if "critic_plan" in args.features else MODEL_PREFIX[args.expert]
+
+
 def _setting_tags(overrides: dict) -> list[str]:
     """Model-id parts for a non-default setting, so that one models/ folder can hold a
     checkpoint per setting (``clone-rule-plan-life40k-0``)."""
@@ -201,14 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.expert == "rule":
         expert = base
     elif args.expert == "critic":
-        from research.candidate_critic import CriticPolicy, load_critic
+        from research.candidate_critic import critic_policy, load_critic
 
         if overrides or args.rule_settings:
             raise SystemExit("--expert critic: the candidate critic is for the default site")
         if args.critic is None:
             raise SystemExit("--expert critic needs --critic DIR (a research.candidate_critic run)")
         critic, families = load_critic(args.critic)
-        expert = CriticPolicy(critic, families, args.critic_margin)
+        expert = critic_policy(critic, families, args.critic_margin)
     else:
         expert = RememberingExpert(
             RolloutPolicy(
@@ -223,8 +228,12 @@ def main(argv: list[str] | None = None) -> int:
                 life_levels=args.life_levels,
             )
         )
+    if "critic_plan" in args.features and args.expert != "critic":
+        raise SystemExit("--features critic_plan: needs --expert critic (the critic it shows)")
     try:
-        observer = Observer(config, args.features, rule=base)
+        observer = Observer(
+            config, args.features, rule=base, critic=expert if args.expert == "critic" else None
+        )
     except ValueError as err:
         raise SystemExit(f"--features: {err}") from None
     observe = None if observer.plain else observer
@@ -317,7 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         config,
         summary,
         feature_rule=base,
-        model_id="-".join([MODEL_PREFIX[args.expert], *_setting_tags(overrides), str(args.seed)]),
+        critic=expert if args.expert == "critic" else None,
+        model_id="-".join([_model_prefix(args), *_setting_tags(overrides), str(args.seed)]),
     )
     if args.test_episodes:
         summary["test"] = held_out_comparison(model, config, base, args.test_episodes, observe)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from tbmsim.actions import Plan, apply_plan
+from tbmsim.candidates import Candidate, candidate_plans
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import (
@@ -152,48 +153,6 @@ def rollout_returns(
         price = terminal_price * config.alpha * config.cutter_weights / config.cutter_weight_sum
         totals += state @ price
     return totals
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """A plan to score, with the name of the family it comes from (for the statistics)."""
-
-    name: str
-    plan: Plan
-
-
-def candidate_plans(
-    life: np.ndarray,
-    rule_plan: Plan,
-    wear: np.ndarray,
-    horizons: Sequence[float] = (10, 25, 50, 100, 200),
-    span_horizons: Sequence[float] = (100, 300),
-    life_levels: Sequence[float] = (0.3, 0.5),
-) -> list[Candidate]:
-    """Distinct plans for an entry: the rule's first, then renew the cutters at 0 alone, with
-    every cutter failing within h strokes at mean wear (``horizons``), with those failing within
-    h that lie inside the span the entry covers anyway (``span_horizons``: they add only the
-    small replacement penalty), and with every cutter below a life level (``life_levels``).
-    Moves are not offered: a move costs beta (0.65) of a cutter's weight against alpha (0.1)
-    for a replacement and has never paid in this site."""
-    life = np.asarray(life, dtype=np.float64)
-    zero = life <= 0.0
-    strokes_left = np.where(zero, 0.0, life / wear)
-    lo, hi = np.flatnonzero(zero)[[0, -1]] if zero.any() else (0, len(life) - 1)
-    inside = np.zeros(len(life), dtype=bool)
-    inside[lo : hi + 1] = True
-    masks: list[tuple[str, np.ndarray]] = [("broken", zero)]
-    masks += [(f"fails<{h:g}", zero | (strokes_left < h)) for h in horizons]
-    masks += [(f"span fails<{h:g}", zero | (inside & (strokes_left < h))) for h in span_horizons]
-    masks += [(f"life<{level:g}", zero | (life < level)) for level in life_levels]
-    out = [Candidate("rule", rule_plan)]
-    seen = {rule_plan.replace}
-    for name, mask in masks:
-        plan = Plan(tuple(np.flatnonzero(mask).tolist()))
-        if plan.replace not in seen:
-            seen.add(plan.replace)
-            out.append(Candidate(name, plan))
-    return out
 
 
 @dataclass

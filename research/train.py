@@ -244,9 +244,12 @@ def save_tbmsim_checkpoint(
     summary: dict,
     feature_rule=None,
     model_id: str | None = None,
+    critic=None,
 ) -> str | None:
     """Save through ``tbmsim.checkpoint`` so the service can serve the clone; ``feature_rule``:
-    the rule behind the ``rule_plan`` feature, saved by kind and parameters."""
+    the rule behind the ``rule_plan`` and ``critic_plan`` features, saved by kind and
+    parameters; ``critic``: the ``tbmsim.candidates.CriticRule`` behind ``critic_plan``, its
+    weights saved beside the policy's."""
     from tbmsim.checkpoint import save_checkpoint
 
     preset = summary["preset"]
@@ -255,6 +258,7 @@ def save_tbmsim_checkpoint(
     checkpoint = save_checkpoint(
         model,
         folder,
+        critic=critic if "critic_plan" in features else None,
         model_id=model_id or f"bc-urgency-{'' if plain else 'features-'}{summary['seed']}",
         observation_features=features,
         feature_rule=(
