@@ -28,6 +28,7 @@ import torch
 from torch import nn
 
 from research.improve import RolloutPolicy
+from research.train import load_rule, site_from_args
 from tbmsim.candidates import CandidateCritic, CriticRule
 from tbmsim.candidates import family_names as candidate_families
 from tbmsim.checkpoint import build_observation, site_mean_wear
@@ -40,7 +41,7 @@ from tbmsim.evaluation import (
     evaluate,
     paired_difference,
 )
-from tbmsim.policies import best_rule
+from tbmsim.policies import UrgencyRule, best_rule
 
 # The candidate families of tbmsim.candidates.candidate_plans with the settings used here.
 HORIZONS = (25, 50, 100, 200)
@@ -58,12 +59,27 @@ def _state_features(life: np.ndarray, rule, wear: np.ndarray) -> np.ndarray:
     return build_observation(FEATURES, life, wear=wear, rule=rule)
 
 
-def _label_episode(args: tuple[int, int, int]) -> list[tuple[np.ndarray, str, float]]:
+def site_and_rule(
+    overrides: dict | None = None, rule_params: dict | None = None
+) -> tuple[SiteConfig, UrgencyRule]:
+    """The site of ``overrides`` (SiteConfig fields) and its base rule: the urgency rule with
+    ``rule_params`` for that site, or the repo's best rule for it when None."""
+    config = SiteConfig().with_overrides(**overrides) if overrides else SiteConfig()
+    if rule_params is not None:
+        return config, UrgencyRule.for_site(config, **rule_params)
+    rule = best_rule(config=config)
+    if not isinstance(rule, UrgencyRule):
+        raise SystemExit(f"the repo's best rule is {rule.name}; the candidate critic needs urgency")
+    return config, rule
+
+
+def _label_episode(
+    args: tuple[int, int, int, dict, dict | None],
+) -> list[tuple[np.ndarray, str, float]]:
     """(state features, candidate family, mean advantage over the rule's plan) of every
     non-rule candidate at every entry stroke of one rule-driven episode."""
-    seed, futures, horizon = args
-    config = SiteConfig()
-    rule = best_rule(config=config)
+    seed, futures, horizon, overrides, rule_params = args
+    config, rule = site_and_rule(overrides, rule_params)
     wear = site_mean_wear(config)
     scorer = RolloutPolicy(
         rule,
@@ -110,10 +126,17 @@ def fit_critic(rows, families: list[str], steps: int, seed: int) -> CandidateCri
     return critic
 
 
-def critic_policy(critic: CandidateCritic, families: list[str], margin: float) -> CriticRule:
-    """The best rule of the default site, with each entry's plan chosen by ``critic``."""
-    config = SiteConfig()
-    rule = best_rule(config=config)
+def critic_policy(
+    critic: CandidateCritic,
+    families: list[str],
+    margin: float,
+    config: SiteConfig | None = None,
+    rule: UrgencyRule | None = None,
+) -> CriticRule:
+    """``rule`` (default: the best rule of ``config``, default: the default site) with each
+    entry's plan chosen by ``critic``."""
+    config = config or SiteConfig()
+    rule = rule or best_rule(config=config)
     wear = site_mean_wear(config)
     return CriticRule(
         rule,
@@ -133,10 +156,21 @@ def load_critic(folder: Path) -> tuple[CandidateCritic, list[str]]:
     """A critic saved by :func:`main` (weights only, ``torch.load(weights_only=True)``)."""
     summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     families = list(summary["families"])
-    critic = CandidateCritic(len(FEATURES) * SiteConfig().n_cutters, len(families))
+    config, _ = site_and_rule(summary.get("site_overrides"), summary.get("rule_params"))
+    critic = CandidateCritic(len(FEATURES) * config.n_cutters, len(families))
     critic.load_state_dict(torch.load(folder / "critic.pt", weights_only=True))
     critic.eval()
     return critic, families
+
+
+def load_critic_rule(folder: Path, margin: float) -> tuple[CriticRule, dict]:
+    """The rule-with-critic of a :func:`main` run, on the site and over the rule it was fitted
+    for, and that site's overrides (runs before settings were recorded: the default site)."""
+    summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    overrides = summary.get("site_overrides") or {}
+    config, rule = site_and_rule(overrides, summary.get("rule_params"))
+    critic, families = load_critic(folder)
+    return critic_policy(critic, families, margin, config, rule), overrides
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -156,23 +190,40 @@ def main(argv: list[str] | None = None) -> int:
         help="with --test-episodes: the margin (chosen on validation) to test on held-out seeds",
     )
     p.add_argument("--test-episodes", type=int, default=0)
+    p.add_argument("--cutter-life", type=float, default=None)
+    p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
+    p.add_argument(
+        "--rule-settings",
+        type=Path,
+        default=None,
+        help="an urgency rule tuned for this setting (research.experiments.tune_rules JSON) "
+        "instead of the repo's best rule",
+    )
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     start = time.monotonic()
-    seeds = range(CRITIC_SEED_BASE + args.seed * 10_000, CRITIC_SEED_BASE + args.seed * 10_000
-                  + args.episodes)
-    jobs = [(s, args.futures, args.horizon) for s in seeds]
+    config, overrides = site_from_args(args)
+    rule_params = (
+        {k: v for k, v in load_rule(config, args.rule_settings).model_dump().items() if k != "wear"}
+        if args.rule_settings
+        else None
+    )
+    config, base = site_and_rule(overrides, rule_params)
+    first = CRITIC_SEED_BASE + args.seed * 10_000
+    jobs = [
+        (s, args.futures, args.horizon, overrides, rule_params)
+        for s in range(first, first + args.episodes)
+    ]
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:
         rows = [row for episode in pool.map(_label_episode, jobs) for row in episode]
     labelled = time.monotonic() - start
     families = family_names()
     critic = fit_critic(rows, families, args.steps, args.seed)
-    config = SiteConfig()
-    rule = evaluate(best_rule(config=config), config, args.val_episodes, VALIDATION_SEED_BASE)
+    rule = evaluate(base, config, args.val_episodes, VALIDATION_SEED_BASE)
     results = {}
     for margin in args.margins:
-        policy = critic_policy(critic, families, margin)
+        policy = critic_policy(critic, families, margin, config, base)
         result = evaluate(policy, config, args.val_episodes, VALIDATION_SEED_BASE)
         results[f"{margin:g}"] = {
             "mean": float(result.reward.mean),
@@ -184,9 +235,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.save(critic.state_dict(), args.out / "critic.pt")
     test = None
     if args.test_episodes and args.test_margin is not None:
-        policy = critic_policy(critic, families, args.test_margin)
+        policy = critic_policy(critic, families, args.test_margin, config, base)
         ours = evaluate(policy, config, args.test_episodes, TEST_SEED_BASE)
-        theirs = evaluate(best_rule(config=config), config, args.test_episodes, TEST_SEED_BASE)
+        theirs = evaluate(base, config, args.test_episodes, TEST_SEED_BASE)
         test = {
             "margin": args.test_margin,
             "mean": float(ours.reward.mean),
@@ -197,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"test": test}), flush=True)
     summary = {
         "command": ["python", "-m", "research.candidate_critic", *(argv or sys.argv[1:])],
+        "site_overrides": overrides,
+        "rule": base.name,
+        "rule_params": rule_params,
         "labelled_candidates": len(rows),
         "labelling_s": labelled,
         "wall_s": time.monotonic() - start,

@@ -206,14 +206,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.expert == "rule":
         expert = base
     elif args.expert == "critic":
-        from research.candidate_critic import critic_policy, load_critic
+        from research.candidate_critic import load_critic_rule
 
-        if overrides or args.rule_settings:
-            raise SystemExit("--expert critic: the candidate critic is for the default site")
         if args.critic is None:
             raise SystemExit("--expert critic needs --critic DIR (a research.candidate_critic run)")
-        critic, families = load_critic(args.critic)
-        expert = critic_policy(critic, families, args.critic_margin)
+        expert, critic_overrides = load_critic_rule(args.critic, args.critic_margin)
+        if critic_overrides != overrides or expert.rule != base:
+            raise SystemExit(
+                f"--critic {args.critic}: fitted over {expert.rule.name} on site settings "
+                f"{critic_overrides or 'default'}, not over {base.name} on "
+                f"{overrides or 'default'}; pass the same --cutter-life, --bearing-check-mode "
+                "and --rule-settings"
+            )
     else:
         expert = RememberingExpert(
             RolloutPolicy(

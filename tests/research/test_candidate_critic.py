@@ -136,3 +136,46 @@ def test_the_seed_sweep_reports_what_each_seed_scored_held_out(tmp_path):
         assert run["held_out_minus_rule"] == paired
         assert run["wall_s"] > run["actor_wall_s"] > 0
     assert report["beat_rule"] == sum(r["held_out_minus_rule"]["mean"] > 0 for r in report["runs"])
+
+
+def test_a_critic_for_another_setting_is_distilled_only_on_that_setting(tmp_path):
+    from research.distill import main as distill
+    from tbmsim.checkpoint import load_checkpoint
+
+    settings = ["--cutter-life", "40000", "--rule-settings", "research/results/rules_life40k.json"]
+    assert (
+        main(
+            [
+                *("--episodes", "1", "--futures", "2", "--horizon", "10", "--steps", "20"),
+                *(
+                    "--val-episodes",
+                    "2",
+                    "--margins",
+                    "0.01",
+                    *settings,
+                    "--out",
+                    str(tmp_path / "c"),
+                ),
+            ]
+        )
+        == 0
+    )
+    summary = json.loads((tmp_path / "c" / "summary.json").read_text())
+    assert summary["site_overrides"] == {"cutter_life": 40000.0}
+    assert summary["rule_params"]["horizon"] == pytest.approx(5.38, abs=0.01)
+    tiny = [
+        *("--expert", "critic", "--critic", str(tmp_path / "c")),
+        *("--features", "cutter_life", "rule_plan", "strokes_left", "critic_plan"),
+        *("--demo-episodes", "1", "--dagger-rounds", "0", "--grad-steps", "10"),
+        *("--batch-size", "64", "--val-episodes", "1", "--net-arch", "16"),
+    ]
+    with pytest.raises(SystemExit, match="not over .* pass the same --cutter-life"):
+        distill([*tiny, "--out", str(tmp_path / "default-site")])
+    with pytest.raises(SystemExit, match="not over"):
+        distill([*tiny, "--cutter-life", "40000", "--out", str(tmp_path / "untuned-rule")])
+    assert distill([*tiny, *settings, "--out", str(tmp_path / "d")]) == 0
+    checkpoint = load_checkpoint(tmp_path / "d" / "checkpoint")
+    assert checkpoint.model_id == "critic-plan-life40k-0"
+    assert checkpoint.site_config.cutter_life == 40000
+    assert checkpoint.feature_critic.rule == checkpoint.feature_rule
+    assert checkpoint.feature_rule.horizon == pytest.approx(5.38, abs=0.01)
