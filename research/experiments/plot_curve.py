@@ -21,6 +21,15 @@ from tbmsim.evaluation import evaluate  # noqa: E402
 from tbmsim.policies import ThresholdRule, best_rule  # noqa: E402
 
 
+def critic_wall_s(summary: dict) -> float:
+    """Wall time of the candidate critic a research.distill run learned from (0 without)."""
+    command = summary.get("command", [])
+    if "--critic" not in command:
+        return 0.0
+    folder = Path(command[command.index("--critic") + 1])
+    return float(json.loads((folder / "summary.json").read_text())["wall_s"])
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path, nargs="+")
@@ -35,9 +44,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--title", default="Behaviour cloning + DAgger of the urgency rule (research.train)"
     )
+    parser.add_argument(
+        "--critic-cost",
+        action="store_true",
+        help="start each research.distill --expert critic run's wall time at its critic's "
+        "(the research.candidate_critic run named by --critic in its command)",
+    )
     args = parser.parse_args(argv)
     summaries = [json.loads((r / "summary.json").read_text()) for r in args.runs]
     curves = [json.loads((r / "curve.json").read_text()) for r in args.runs]
+    if args.critic_cost:
+        for summary, curve in zip(summaries, curves, strict=True):
+            offset = critic_wall_s(summary)
+            for point in curve:
+                point["wall_s"] += offset
     config = SiteConfig().with_overrides(**summaries[0]["site_overrides"])
     first, count = summaries[0]["validation_seeds"]
     references = {
@@ -64,7 +84,10 @@ def main(argv: list[str] | None = None) -> None:
             ax.axhline(value, color="k", linestyle=style, label=f"{name} {value:.1f}")
         ax.set_ylim(bottom=max(min(p["validation"] for c in curves for p in c) - 2, 960))
         ax.grid(alpha=0.3)
-    axes[0].set_xlabel("wall time [min] (2 shared CPU cores)")
+    axes[0].set_xlabel(
+        "wall time [min] (2 shared CPU cores"
+        + (", from the critic's labelling)" if args.critic_cost else ")")
+    )
     axes[1].set_xlabel("environment strokes")
     axes[0].set_ylabel(f"mean validation reward ({count} episodes)")
     axes[1].legend(fontsize=8, loc="lower right")
