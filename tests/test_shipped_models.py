@@ -34,3 +34,44 @@ def test_the_default_is_evaluated_against_todays_best_rule():
     plan = decode(checkpoint.predict(checkpoint.observe(life)), checkpoint.n_cutters)
     assert checkpoint.n_cutters - 1 in plan.replace  # the broken outer cutter is renewed
     assert decode(checkpoint.predict(checkpoint.observe(np.ones(checkpoint.n_cutters)))).is_empty
+
+
+def _state_where_the_critic_overrules(checkpoint) -> np.ndarray:
+    """The first entry state of a rule-driven episode where the default's critic picks another
+    plan than its rule, and the actor carries out the critic's plan."""
+    from tbmsim.env import CutterChangingEnv
+
+    critic = checkpoint.feature_critic
+    env = CutterChangingEnv(config=checkpoint.site_config)
+    life, _ = env.reset(seed=1_000_000)
+    for _ in range(checkpoint.site_config.strokes_per_episode):
+        state = np.asarray(life, dtype=np.float64)
+        if critic(state) != critic.rule(state):
+            return state
+        life, *_ = env.step_plan(critic.rule(state))
+    raise AssertionError("the critic never overruled its rule on a validation episode")
+
+
+def test_the_service_advises_the_default_where_it_overrules_the_rule(tmp_path):
+    from service_fixtures import app_clients
+
+    loaded, _ = scan_models(MODELS)
+    default = (MODELS / "DEFAULT").read_text(encoding="utf-8").strip()
+    checkpoint = loaded[default]
+    if checkpoint.manifest.feature_critic is None:
+        return  # a default without a critic has no such state
+    paired = checkpoint.manifest.evaluation["paired_difference"]
+    assert paired["ci95_low"] > 0  # shipped with a critic only because it beat the rule
+    life = _state_where_the_critic_overrules(checkpoint)
+    model_plan = decode(checkpoint.predict(checkpoint.observe(life)), checkpoint.n_cutters)
+    assert model_plan == checkpoint.feature_critic(life)
+    with app_clients(MODELS, f"sqlite:///{tmp_path / 'service.db'}") as start:
+        body = start().post("/recommend", json={"cutter_life": life.tolist()}).json()
+    assert body["model"]["id"] == default
+    assert body["replace"] == list(model_plan.replace)
+    assert body["baseline"]["replace"] == list(checkpoint.feature_rule(life).replace)
+    assert body["replace"] != body["baseline"]["replace"]
+    assert body["recommended_source"] == "model"
+    if body["baseline"]["estimated_reward"] > body["estimated_reward"]:
+        # The rule's plan wins this one stroke; the operator is told why the model's stands.
+        assert any("this plan is advised" in w for w in body["warnings"])
