@@ -43,7 +43,7 @@ rules: $(STAMP)
 
 # The README's Table-3 comparison (several minutes on 2 cores).
 results: $(STAMP)
-	$(PY) -m trainer results clone-rule-plan-0 bc-urgency-0 td3-cpu-default --episodes 100 --out docs/results.md
+	$(PY) -m trainer results critic-plan-0 clone-rule-plan-0 bc-urgency-0 td3-cpu-default --episodes 100 --out docs/results.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
