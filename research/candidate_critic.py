@@ -145,7 +145,7 @@ def critic_policy(
         margin=margin,
         wear=wear,
         input_features=FEATURES,
-        critic_inputs=lambda life: _state_features(life, rule, wear),
+        critic_inputs=lambda life, rule_plan: _state_features(life, lambda _: rule_plan, wear),
         horizons=HORIZONS,
         span_horizons=SPAN_HORIZONS,
         life_levels=LIFE_LEVELS,

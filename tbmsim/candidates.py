@@ -125,13 +125,14 @@ class CriticRule:
         margin: float,
         wear: np.ndarray,
         input_features: Sequence[str],
-        critic_inputs: Callable[[np.ndarray], np.ndarray],
+        critic_inputs: Callable[[np.ndarray, Plan], np.ndarray],
         horizons: Sequence[float],
         span_horizons: Sequence[float],
         life_levels: Sequence[float],
     ) -> None:
-        """``critic_inputs``: the state's critic input vector (float32), the observation blocks
-        ``input_features`` it was trained on; ``wear``: the site's mean wear per stroke per
+        """``critic_inputs``: the critic's input vector (float32) for a state and the rule's plan
+        for it (computed once per state), the observation blocks ``input_features`` it was
+        trained on; ``wear``: the site's mean wear per stroke per
         cutter (for the candidates)."""
         expected = family_names(horizons, span_horizons, life_levels)
         if list(families) != expected:
@@ -163,12 +164,14 @@ class CriticRule:
     def scored_candidates(self, life: np.ndarray) -> list[tuple[Candidate, float]]:
         """Every candidate of an entry state with its predicted advantage (the rule's: 0)."""
         life = np.asarray(life, dtype=np.float64)
+        rule_plan = self.rule(life)
         candidates = candidate_plans(
-            life, self.rule(life), self.wear, self.horizons, self.span_horizons, self.life_levels
+            life, rule_plan, self.wear, self.horizons, self.span_horizons, self.life_levels
         )
         if len(candidates) == 1:
             return [(candidates[0], 0.0)]
-        inputs = torch.as_tensor(np.asarray(self.critic_inputs(life), dtype=np.float32))[None]
+        inputs = self.critic_inputs(life, rule_plan)
+        inputs = torch.as_tensor(np.asarray(inputs, dtype=np.float32))[None]
         with torch.inference_mode():
             predicted = self.critic(inputs)[0].numpy()
         return [(candidates[0], 0.0)] + [

@@ -377,8 +377,9 @@ def critic_rule(
     wear = site_mean_wear(site)
     inputs = tuple(critic.input_features)
 
-    def critic_inputs(life: np.ndarray) -> np.ndarray:
-        return build_observation(inputs, life, wear=wear, rule=rule)
+    def critic_inputs(life: np.ndarray, rule_plan: Any) -> np.ndarray:
+        # The rule's plan for this very state is known: rule_plan is not computed again.
+        return build_observation(inputs, life, wear=wear, rule=lambda _state: rule_plan)
 
     return CriticRule(
         rule,

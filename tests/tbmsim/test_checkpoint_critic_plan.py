@@ -63,7 +63,9 @@ def _critic_rule(site: SiteConfig, critic: CandidateCritic, margin: float) -> Cr
         margin=margin,
         wear=wear,
         input_features=INPUTS,
-        critic_inputs=lambda life: build_observation(INPUTS, life, wear=wear, rule=rule),
+        critic_inputs=lambda life, plan: build_observation(
+            INPUTS, life, wear=wear, rule=lambda _: plan
+        ),
         **LEVELS,
     )
 
@@ -123,7 +125,7 @@ def test_families_must_match_the_candidates():
             margin=0.0,
             wear=np.ones(41),
             input_features=INPUTS,
-            critic_inputs=lambda life: life,
+            critic_inputs=lambda life, plan: life,
             **LEVELS,
         )
 
@@ -208,9 +210,7 @@ class _CriticObserved(gym.ObservationWrapper):
         self.observation_space = spaces.Box(0.0, 1.0, (3 * env.config.n_cutters,), np.float32)
 
     def observation(self, observation):
-        return build_observation(
-            FEATURES, observation, rule=self.rule, critic=self.critic_rule
-        )
+        return build_observation(FEATURES, observation, rule=self.rule, critic=self.critic_rule)
 
 
 def _save(site: SiteConfig, folder):
