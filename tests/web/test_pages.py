@@ -219,6 +219,29 @@ def test_models_page_shows_active_model_and_manifest_evaluation(page_client):
     assert "seeds 3000000..3000002 (3 episodes of 1000 strokes)" in html
 
 
+def test_models_page_names_the_rule_and_the_critic_a_model_observes(tmp_path):
+    from service_fixtures import app_clients
+
+    from tbmsim.checkpoint import load_checkpoint
+
+    shipped = Path(__file__).resolve().parents[2] / "models"
+    manifest = load_checkpoint(shipped / "critic-plan-0").manifest
+    with app_clients(shipped, f"sqlite:///{tmp_path / 'models-page.db'}") as start:
+        html = start().get("/ui/models").text
+    detail = re.search(r'<section class="card model-detail" id="model-critic-plan-0">.*?</section>',
+                       html, re.S).group(0)
+    assert "rule_plan, strokes_left, critic_plan" in detail
+    rule = "urgency(horizon=50.0, urgency=4.0, span_bonus=25.0)"
+    assert f"<dt>Feature rule</dt><dd>{rule}</dd>" in detail
+    assert (
+        f"<dt>Candidate critic</dt><dd>8 candidate families, margin 0.01, reads cutter_life, "
+        f"rule_plan, strokes_left (critic.pt, sha256 {manifest.feature_critic.weights_sha256[:12]})"
+    ) in detail
+    plain = re.search(r'<section class="card model-detail" id="model-bc-urgency-0">.*?</section>',
+                      html, re.S).group(0)
+    assert "Feature rule" not in plain and "Candidate critic" not in plain
+
+
 def test_models_page_reports_a_broken_checkpoint(make_page_client, web_models, tmp_path):
     import shutil
 
