@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from research.improve import RolloutPolicy
-from research.train import load_rule, site_from_args
+from research.train import add_setting_arguments, load_rule, site_from_args
 from tbmsim.candidates import CandidateCritic, CriticRule
 from tbmsim.candidates import family_names as candidate_families
 from tbmsim.checkpoint import build_observation, site_mean_wear
@@ -190,15 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         help="with --test-episodes: the margin (chosen on validation) to test on held-out seeds",
     )
     p.add_argument("--test-episodes", type=int, default=0)
-    p.add_argument("--cutter-life", type=float, default=None)
-    p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
-    p.add_argument(
-        "--rule-settings",
-        type=Path,
-        default=None,
-        help="an urgency rule tuned for this setting (research.experiments.tune_rules JSON) "
-        "instead of the repo's best rule",
-    )
+    add_setting_arguments(p)
     p.add_argument("--out", type=Path, required=True)
     args = p.parse_args(argv)
     torch.set_num_threads(1)

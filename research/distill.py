@@ -51,6 +51,7 @@ from research.agent import (
 from research.improve import RolloutPolicy
 from research.train import (
     SEEDS_PER_RUN,
+    add_setting_arguments,
     held_out_comparison,
     load_rule,
     save_tbmsim_checkpoint,
@@ -174,15 +175,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--horizons", type=float, nargs="*", default=[25, 50, 100, 200])
     p.add_argument("--life-levels", type=float, nargs="*", default=[0.5])
     p.add_argument("--workers", type=int, default=2, help="labelling processes")
-    p.add_argument(
-        "--rule-settings",
-        type=Path,
-        default=None,
-        help="an urgency rule tuned for this setting (research.experiments.tune_rules JSON) "
-        "instead of the repo's best rule",
-    )
-    p.add_argument("--cutter-life", type=float, default=None)
-    p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
+    add_setting_arguments(p)
     p.add_argument("--val-episodes", type=int, default=20)
     p.add_argument("--test-episodes", type=int, default=0, help="held-out episodes at the end")
     args = p.parse_args(argv)

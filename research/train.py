@@ -62,6 +62,20 @@ def load_rule(config: SiteConfig, path: Path) -> UrgencyRule:
     return UrgencyRule.for_site(config, **params)
 
 
+def add_setting_arguments(p: argparse.ArgumentParser) -> None:
+    """``--cutter-life``, ``--bearing-check-mode`` (read by :func:`site_from_args`) and
+    ``--rule-settings`` (None: the repo's best rule for the site)."""
+    p.add_argument(
+        "--rule-settings",
+        type=Path,
+        default=None,
+        help="an urgency rule tuned for this setting (research.experiments.tune_rules JSON) "
+        "instead of the repo's best rule",
+    )
+    p.add_argument("--cutter-life", type=float, default=None)
+    p.add_argument("--bearing-check-mode", choices=["paper", "code"], default=None)
+
+
 def site_from_args(args: argparse.Namespace) -> tuple[SiteConfig, dict]:
     overrides = {}
     if args.cutter_life is not None:
