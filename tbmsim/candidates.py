@@ -73,17 +73,24 @@ def candidate_plans(
     lo, hi = np.flatnonzero(zero)[[0, -1]] if zero.any() else (0, len(life) - 1)
     inside = np.zeros(len(life), dtype=bool)
     inside[lo : hi + 1] = True
-    masks: list[tuple[str, np.ndarray]] = [("broken", zero)]
-    masks += [(f"fails<{h:g}", zero | (strokes_left < h)) for h in horizons]
-    masks += [(f"span fails<{h:g}", zero | (inside & (strokes_left < h))) for h in span_horizons]
-    masks += [(f"life<{level:g}", zero | (life < level)) for level in life_levels]
+    masks = np.concatenate(
+        [
+            zero[None, :],
+            strokes_left[None, :] < np.asarray(horizons, dtype=np.float64).reshape(-1, 1),
+            inside
+            & (strokes_left[None, :] < np.asarray(span_horizons, dtype=np.float64).reshape(-1, 1)),
+            life[None, :] < np.asarray(life_levels, dtype=np.float64).reshape(-1, 1),
+        ]
+    )
+    masks |= zero
     out = [Candidate("rule", rule_plan)]
     seen = {rule_plan.replace}
-    for name, mask in masks:
-        plan = Plan(tuple(np.flatnonzero(mask).tolist()))
-        if plan.replace not in seen:
-            seen.add(plan.replace)
-            out.append(Candidate(name, plan))
+    # Runs per request at an entry: a Plan is built only for a family's first distinct mask.
+    for name, mask in zip(family_names(horizons, span_horizons, life_levels), masks, strict=True):
+        replace = tuple(np.flatnonzero(mask).tolist())
+        if replace not in seen:
+            seen.add(replace)
+            out.append(Candidate(name, Plan(replace)))
     return out
 
 
@@ -161,10 +168,14 @@ class CriticRule:
     def remember(self, life_after_last_plan: np.ndarray) -> None:
         """History-free: nothing to remember (the rules' interface)."""
 
-    def scored_candidates(self, life: np.ndarray) -> list[tuple[Candidate, float]]:
-        """Every candidate of an entry state with its predicted advantage (the rule's: 0)."""
+    def scored_candidates(
+        self, life: np.ndarray, rule_plan: Plan | None = None
+    ) -> list[tuple[Candidate, float]]:
+        """Every candidate of an entry state with its predicted advantage (the rule's: 0);
+        ``rule_plan``: the rule's plan for this state when the caller has it already."""
         life = np.asarray(life, dtype=np.float64)
-        rule_plan = self.rule(life)
+        if rule_plan is None:
+            rule_plan = self.rule(life)
         candidates = candidate_plans(
             life, rule_plan, self.wear, self.horizons, self.span_horizons, self.life_levels
         )
@@ -179,10 +190,14 @@ class CriticRule:
         ]
 
     def __call__(self, observation: np.ndarray) -> Plan:
+        return self.plan_given(observation, None)
+
+    def plan_given(self, observation: np.ndarray, rule_plan: Plan | None) -> Plan:
+        """The plan for a state whose rule plan the caller may know already (None: not)."""
         life = np.asarray(observation, dtype=np.float64)
         if life.min() > 0.0:
-            return self.rule(life)
-        scored = self.scored_candidates(life)
+            return self.rule(life) if rule_plan is None else rule_plan
+        scored = self.scored_candidates(life, rule_plan)
         if len(scored) == 1:
             return scored[0][0].plan
         values = [value for _, value in scored[1:]]

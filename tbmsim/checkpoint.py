@@ -595,13 +595,14 @@ class Checkpoint:
                     f"previous_life_after: expected {self.n_cutters} values, got {before.shape[0]}"
                 )
         wear = self.mean_wear if _WEAR_FEATURES.intersection(features) else None
+        rule, critic = self.feature_rule, self.feature_critic
+        if rule is not None and critic is not None:
+            # One request, one state: the rule's plan serves rule_plan and the critic's inputs.
+            plan = rule(life)
+            chooser = critic
+            rule, critic = (lambda _state: plan), (lambda state: chooser.plan_given(state, plan))
         return build_observation(
-            features,
-            life,
-            wear=wear,
-            previous_life_after=before,
-            rule=self.feature_rule,
-            critic=self.feature_critic,
+            features, life, wear=wear, previous_life_after=before, rule=rule, critic=critic
         )
 
     @functools.cached_property

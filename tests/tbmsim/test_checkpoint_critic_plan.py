@@ -94,6 +94,43 @@ def test_candidates_start_with_the_rules_plan_and_are_distinct():
     assert by_name["life<0.5"].replace == (5, 39, 40)
 
 
+def _candidates_one_by_one(life, rule_plan, wear, horizons, span_horizons, life_levels):
+    """The families spelled out one at a time, as their docstring words them."""
+    zero = life <= 0
+    left = np.where(zero, 0.0, life / wear)
+    at_zero = np.flatnonzero(zero)
+    inside = np.zeros(len(life), dtype=bool)
+    if len(at_zero):
+        inside[at_zero[0] : at_zero[-1] + 1] = True
+    else:
+        inside[:] = True
+    families = [("broken", zero)]
+    families += [(f"fails<{h:g}", zero | (left < h)) for h in horizons]
+    families += [(f"span fails<{h:g}", zero | (inside & (left < h))) for h in span_horizons]
+    families += [(f"life<{v:g}", zero | (life < v)) for v in life_levels]
+    out, seen = [("rule", rule_plan)], [rule_plan]
+    for name, mask in families:
+        plan = Plan(tuple(int(i) for i in range(len(life)) if mask[i]))
+        if plan not in seen:
+            seen.append(plan)
+            out.append((name, plan))
+    return out
+
+
+@pytest.mark.parametrize(
+    "levels", [LEVELS, {"horizons": [], "span_horizons": [], "life_levels": []}]
+)
+def test_candidates_match_the_families_spelled_out_one_by_one(levels):
+    rule = UrgencyRule(**RULE["params"])
+    wear = np.asarray(rule.wear)
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        life = rng.random(41) ** rng.uniform(0.3, 4.0)
+        life[rng.random(41) < 0.05] = 0.0
+        ours = [(c.name, c.plan) for c in candidate_plans(life, rule(life), wear, **levels)]
+        assert ours == _candidates_one_by_one(life, rule(life), wear, **levels)
+
+
 def test_the_critic_rule_takes_a_candidate_only_above_the_margin():
     site = SiteConfig()
     life = _entry_state()
