@@ -139,8 +139,7 @@ class CriticRule:
     ) -> None:
         """``critic_inputs``: the critic's input vector (float32) for a state and the rule's plan
         for it (computed once per state), the observation blocks ``input_features`` it was
-        trained on; ``wear``: the site's mean wear per stroke per
-        cutter (for the candidates)."""
+        trained on; ``wear``: the site's mean wear per stroke per cutter (for the candidates)."""
         expected = family_names(horizons, span_horizons, life_levels)
         if list(families) != expected:
             raise ValueError(f"families {list(families)} do not match the candidates {expected}")

@@ -922,7 +922,7 @@ def save_checkpoint(
     folder.mkdir(parents=True, exist_ok=True)
     weights_file = fields.get("weights_file", "policy.pt")
     weights_path = folder / weights_file
-    _save_tensors(policy_weights(model), weights_path)
+    weights_sha256 = _save_tensors(policy_weights(model), weights_path)
     if critic is not None:
         critic_state = {
             key: value.detach().cpu().clone().contiguous()
@@ -941,7 +941,7 @@ def save_checkpoint(
         "git_commit": git_commit(),
         "created_at": datetime.now(UTC),
         **fields,
-        "weights_sha256": _sha256(weights_path),
+        "weights_sha256": weights_sha256,
     }
     try:
         manifest = Manifest.model_validate(values)
