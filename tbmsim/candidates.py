@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from tbmsim.actions import Plan
 
@@ -84,13 +85,15 @@ def candidate_plans(
     )
     masks |= zero
     out = [Candidate("rule", rule_plan)]
-    seen = {rule_plan.replace}
+    rule_mask = np.zeros(len(life), dtype=bool)
+    rule_mask[list(rule_plan.replace)] = True
+    seen = {rule_mask.tobytes()}
     # Runs per request at an entry: a Plan is built only for a family's first distinct mask.
     for name, mask in zip(family_names(horizons, span_horizons, life_levels), masks, strict=True):
-        replace = tuple(np.flatnonzero(mask).tolist())
-        if replace not in seen:
-            seen.add(replace)
-            out.append(Candidate(name, Plan(replace)))
+        key = mask.tobytes()
+        if key not in seen:
+            seen.add(key)
+            out.append(Candidate(name, Plan(tuple(np.flatnonzero(mask).tolist()))))
     return out
 
 
@@ -145,6 +148,13 @@ class CriticRule:
             raise ValueError(f"families {list(families)} do not match the candidates {expected}")
         self.rule = rule
         self.critic = critic.eval()
+        # Called per request at an entry: the layers' functional form skips the module
+        # machinery (same kernels, the same numbers).
+        self._layers = [
+            (layer.weight.detach(), layer.bias.detach())
+            for layer in critic.net
+            if isinstance(layer, nn.Linear)
+        ]
         self.families = list(families)
         self.index = {name: k for k, name in enumerate(self.families)}
         self.margin = float(margin)
@@ -180,10 +190,13 @@ class CriticRule:
         )
         if len(candidates) == 1:
             return [(candidates[0], 0.0)]
-        inputs = self.critic_inputs(life, rule_plan)
-        inputs = torch.as_tensor(np.asarray(inputs, dtype=np.float32))[None]
+        hidden = torch.as_tensor(np.asarray(self.critic_inputs(life, rule_plan), dtype=np.float32))
         with torch.inference_mode():
-            predicted = self.critic(inputs)[0].numpy()
+            for k, (weight, bias) in enumerate(self._layers):
+                hidden = F.linear(hidden, weight, bias)
+                if k < len(self._layers) - 1:
+                    hidden = torch.relu(hidden)
+            predicted = hidden.numpy()
         return [(candidates[0], 0.0)] + [
             (c, float(predicted[self.index[c.name]])) for c in candidates[1:]
         ]
