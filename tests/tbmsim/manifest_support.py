@@ -24,3 +24,29 @@ def manifest_fields(features: list[str], **extra) -> dict:
         "weights_sha256": "0" * 64,
         **extra,
     }
+
+
+def save_tiny_td3(env, folder, site, model_id: str, **fields):
+    """A fresh TD3 (one hidden layer of 8) on ``env``, saved as a checkpoint of ``site``;
+    ``fields``: the feature-specific manifest fields. Returns (model, checkpoint)."""
+    from stable_baselines3 import TD3
+
+    from tbmsim.checkpoint import save_checkpoint
+
+    model = TD3(
+        "MlpPolicy", env, buffer_size=100, seed=5, device="cpu", policy_kwargs={"net_arch": [8]}
+    )
+    checkpoint = save_checkpoint(
+        model,
+        folder,
+        model_id=model_id,
+        net_arch=[8],
+        activation="relu",
+        site_config=site.model_dump(),
+        preset={"algorithm": "TD3", "net_arch": [8], "activation": "relu", "buffer_size": 100},
+        preset_name="tiny",
+        seeds=[5],
+        timesteps=0,
+        **fields,
+    )
+    return model, checkpoint

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from manifest_support import manifest_fields
+from manifest_support import manifest_fields, save_tiny_td3
 
 from tbmsim.actions import Plan
 from tbmsim.candidates import CandidateCritic, CriticRule, candidate_plans, family_names
@@ -21,7 +21,6 @@ from tbmsim.checkpoint import (
     Manifest,
     build_observation,
     load_checkpoint,
-    save_checkpoint,
     site_mean_wear,
 )
 from tbmsim.config import SiteConfig
@@ -251,25 +250,15 @@ class _CriticObserved(gym.ObservationWrapper):
 
 
 def _save(site: SiteConfig, folder):
-    from stable_baselines3 import TD3
 
     critic_rule = _critic_rule(site, _critic(site.n_cutters, {"life<0.5": 0.05}), margin=0.01)
     env = _CriticObserved(CutterChangingEnv(config=site), critic_rule.rule, critic_rule)
-    model = TD3(
-        "MlpPolicy", env, buffer_size=100, seed=5, device="cpu", policy_kwargs={"net_arch": [8]}
-    )
-    checkpoint = save_checkpoint(
-        model,
+    model, checkpoint = save_tiny_td3(
+        env,
         folder,
+        site,
+        "tiny-critic-plan",
         critic=critic_rule,
-        model_id="tiny-critic-plan",
-        net_arch=[8],
-        activation="relu",
-        site_config=site.model_dump(),
-        preset={"algorithm": "TD3", "net_arch": [8], "activation": "relu", "buffer_size": 100},
-        preset_name="tiny",
-        seeds=[5],
-        timesteps=0,
         observation_features=FEATURES,
         feature_rule=RULE,
     )

@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from manifest_support import manifest_fields
+from manifest_support import manifest_fields, save_tiny_td3
 
 from tbmsim.checkpoint import (
     CheckpointError,
     Manifest,
     build_observation,
     load_checkpoint,
-    save_checkpoint,
 )
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
@@ -74,24 +73,14 @@ class _RuleObserved(gym.ObservationWrapper):
 
 
 def _save(site: SiteConfig, folder, feature_rule=RULE):
-    from stable_baselines3 import TD3
 
     rule = make_rule(RULE["kind"], site, **RULE["params"])
     env = _RuleObserved(CutterChangingEnv(config=site), rule)
-    model = TD3(
-        "MlpPolicy", env, buffer_size=100, seed=5, device="cpu", policy_kwargs={"net_arch": [8]}
-    )
-    checkpoint = save_checkpoint(
-        model,
+    model, checkpoint = save_tiny_td3(
+        env,
         folder,
-        model_id="tiny-rule-plan",
-        net_arch=[8],
-        activation="relu",
-        site_config=site.model_dump(),
-        preset={"algorithm": "TD3", "net_arch": [8], "activation": "relu", "buffer_size": 100},
-        preset_name="tiny",
-        seeds=[5],
-        timesteps=0,
+        site,
+        "tiny-rule-plan",
         observation_features=FEATURES,
         feature_rule=feature_rule,
     )
