@@ -152,24 +152,30 @@ def critic_policy(
     )
 
 
-def load_critic(folder: Path) -> tuple[CandidateCritic, list[str]]:
-    """A critic saved by :func:`main` (weights only, ``torch.load(weights_only=True)``)."""
+def _load_run(folder: Path) -> tuple[CandidateCritic, list[str], SiteConfig, UrgencyRule, dict]:
+    """A :func:`main` run's critic (weights only, ``torch.load(weights_only=True)``), its
+    families, site, base rule and site overrides (runs before settings were recorded: the
+    default site)."""
     summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
     families = list(summary["families"])
-    config, _ = site_and_rule(summary.get("site_overrides"), summary.get("rule_params"))
+    overrides = summary.get("site_overrides") or {}
+    config, rule = site_and_rule(overrides, summary.get("rule_params"))
     critic = CandidateCritic(len(FEATURES) * config.n_cutters, len(families))
     critic.load_state_dict(torch.load(folder / "critic.pt", weights_only=True))
     critic.eval()
+    return critic, families, config, rule, overrides
+
+
+def load_critic(folder: Path) -> tuple[CandidateCritic, list[str]]:
+    """A critic saved by :func:`main` and its candidate families."""
+    critic, families, *_ = _load_run(folder)
     return critic, families
 
 
 def load_critic_rule(folder: Path, margin: float) -> tuple[CriticRule, dict]:
     """The rule-with-critic of a :func:`main` run, on the site and over the rule it was fitted
-    for, and that site's overrides (runs before settings were recorded: the default site)."""
-    summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-    overrides = summary.get("site_overrides") or {}
-    config, rule = site_and_rule(overrides, summary.get("rule_params"))
-    critic, families = load_critic(folder)
+    for, and that site's overrides."""
+    critic, families, config, rule, overrides = _load_run(folder)
     return critic_policy(critic, families, margin, config, rule), overrides
 
 
