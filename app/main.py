@@ -25,7 +25,7 @@ from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
-from app.services.registry import ModelRegistry
+from app.services.registry import FleetError, ModelRegistry
 from tbmsim.actions import warm_up_kernels
 
 log = logging.getLogger("app")
@@ -61,8 +61,15 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         log.exception("cannot prepare the database at %s", database.engine.url)
         database.dispose()
         raise
-    registry = ModelRegistry(settings.models_dir, settings.active_model)
-    registry.reload()
+    registry = ModelRegistry(settings.models_dir, settings.active_model, settings.fleet)
+    try:
+        registry.reload(strict=True)
+    except FleetError as err:
+        # A TBM mapped to a model that is not there would be answered by another machine's
+        # model: the service does not start.
+        log.error("%s", err)
+        database.dispose()
+        raise
     # The plan kernels compile or load on first use: pay it here, not in the first request.
     warm_up_kernels()
     try:
@@ -76,10 +83,14 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.advisor = advisor
     app.state.writer = RecommendationWriter(database)
     log.info(
-        "serving with database %s, models from %s, baseline %s",
+        "serving with database %s, models from %s, baselines: %s",
         database.engine.url.render_as_string(hide_password=True),
         settings.models_dir,
-        app.state.advisor.rule_name,
+        ", ".join(
+            f"{model_id}: {advisor.baseline_for(checkpoint).name}"
+            for model_id, checkpoint in sorted(registry.current.models.items())
+        )
+        or "none",
     )
     try:
         yield

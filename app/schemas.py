@@ -79,7 +79,11 @@ class RecommendRequest(_Body):
         description="Life of each cutter in [0, 1] (1 new, 0 broken), index 0 the centre-most; "
         "exactly as many as the model's cutterhead has.",
     )
-    model: ModelId | None = Field(None, description="Model id; default: the active model.")
+    model: ModelId | None = Field(
+        None,
+        description="Model id; default: the model TBM_FLEET maps this tbm_id to, else the "
+        "active model.",
+    )
     blocky_broken: list[CutterIndex] = Field(
         default_factory=list,
         max_length=MAX_CUTTERS,
@@ -125,6 +129,30 @@ class PlanScore(BaseModel):
     good_cutters_after: int
     bearing_failure: bool
     warnings: list[str]
+    cutters_changed: int = Field(
+        description="Cutters this plan changes: each replaced, and each moved (a new cutter goes "
+        "in behind it)."
+    )
+    downtime_minutes: float | None = Field(
+        description="The stop this plan costs in the site's units: one cutterhead entry plus "
+        "each change (the model's site_config entry_minutes and cutter_change_minutes); 0 "
+        "without an entry; null where the site gives no minutes."
+    )
+    cutter_cost: float | None = Field(
+        description="New cutters times the site's cutter_price; null where the site gives none."
+    )
+
+
+class PlanValues(BaseModel):
+    """The model's trained TD3 critic on this state (docs/service.md, "Values")."""
+
+    model: float = Field(description="Q of the model's plan: its discounted return from here.")
+    baseline: float = Field(description="Q of the rule's plan (then the model's policy).")
+    do_nothing: float = Field(description="Q of entering nothing now (then the model's policy).")
+    value_margin: float = Field(
+        description="Lead the rule's plan needs to be advised over the model's (chosen on "
+        "validation seeds; 1e9: always the model's)."
+    )
 
 
 class Baseline(PlanScore):
@@ -150,11 +178,16 @@ class Recommendation(BaseModel):
         description="Safety findings on the model's plan, and a note when the rule's plan "
         "scores better on this state."
     )
+    values: PlanValues | None = Field(
+        description="The critic's values of the model's plan, the rule's plan and no plan; null "
+        "for a model without a trained critic for its actor."
+    )
     recommended_source: RecommendedSource = Field(
         description="Which plan the service advises: 'model' or 'baseline' (the rule's plan, "
         "when the model's is unsafe, when the model scored below this rule on held-out "
-        "episodes, or when the rule's plan scores more on this stroke and no held-out "
-        "evaluation shows the model beating the rule)."
+        "episodes, when the critic values the rule's plan above the model's by more than the "
+        "model's value_margin, or, for a model without values, when the rule's plan scores "
+        "more on this stroke and no held-out evaluation shows the model beating the rule)."
     )
     baseline: Baseline
     tbm_id: str | None

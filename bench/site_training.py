@@ -32,7 +32,9 @@ from pathlib import Path
 from tbmsim.config import SiteConfig, load_config
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_SITES = ("sites/6m.yaml", "sites/10m-300k.yaml", "sites/12.3m-40k.yaml")
+DEFAULT_SITES = (
+    "sites/6m.yaml", "sites/9.4m-250k.yaml", "sites/10m-300k.yaml", "sites/12.3m-40k.yaml",
+)
 
 
 def model_id_for(site: str | None) -> str:

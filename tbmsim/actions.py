@@ -34,6 +34,7 @@ __all__ = [
     "decode",
     "decode_targets",
     "encode",
+    "encode_targets",
     "moves_to_json",
     "plan_from_json",
     "plan_to_json",
@@ -244,6 +245,18 @@ def encode(plan: Plan, n_cutters: int) -> np.ndarray:
     acted = np.flatnonzero(targets != LEAVE)
     action[acted, targets[acted]] = 1.0
     return action.reshape(-1)
+
+
+def encode_targets(targets: np.ndarray) -> np.ndarray:
+    """Plans as per-cutter targets (B, n) -> their flat encodings (B, n*n), float32: +1 at each
+    acting row's target, -1 elsewhere (:func:`encode` for a batch, without the plan checks). The
+    recipe's TD3 critic learns Q in this encoding and the service asks it in the same one."""
+    targets = np.asarray(targets)
+    batch, n = targets.shape
+    action = np.full((batch, n * n), -1.0, dtype=np.float32)
+    rows, cutters = np.nonzero(targets != LEAVE)
+    action[rows, cutters * n + targets[rows, cutters]] = 1.0
+    return action
 
 
 def apply_targets(state: np.ndarray, targets: np.ndarray) -> PlanOutcome:

@@ -50,6 +50,11 @@ class Settings(BaseSettings):
         "`python -m tbmsim tune-rules --site ... --out FILE`); unset: the repo's, tuned for the "
         "default site.",
     )
+    fleet: Path | None = Field(
+        None,
+        description="Fleet YAML: TBM id -> model id (one line each, `TBM-7: site-9.4m-250k`). A "
+        "request with that tbm_id and no `model` is answered by that model.",
+    )
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
 
     @field_validator("cors_origins", mode="before")
@@ -64,7 +69,7 @@ class Settings(BaseSettings):
     def _upper_level(cls, value: object) -> object:
         return value.upper() if isinstance(value, str) else value
 
-    @field_validator("active_model", "api_key", "rule_settings", mode="before")
+    @field_validator("active_model", "api_key", "rule_settings", "fleet", mode="before")
     @classmethod
     def _empty_is_unset(cls, value: object) -> object:
         # docker compose passes `TBM_API_KEY=` for an unset variable; that must not mean "".

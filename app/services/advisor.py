@@ -9,6 +9,7 @@ pays later, so "the rule scores more on this state" usually means "the rule woul
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,7 @@ __all__ = [
     "Advice",
     "Advisor",
     "HeldOut",
+    "PlanValues",
     "ScoredPlan",
     "held_out_against",
     "held_out_of",
@@ -140,6 +142,17 @@ def held_out_against(checkpoint: Checkpoint, rule_name: str) -> HeldOut | None:
 
 
 @dataclass(frozen=True)
+class PlanValues:
+    """The model's trained critic on one state: Q of the model's plan, the rule's plan and no
+    plan, and the lead the rule's plan needs to be advised (the manifest's ``value_margin``)."""
+
+    model: float
+    baseline: float
+    do_nothing: float
+    value_margin: float
+
+
+@dataclass(frozen=True)
 class Advice:
     model_plan: ScoredPlan
     do_nothing_reward: float
@@ -148,6 +161,7 @@ class Advice:
     baseline: ScoredPlan
     warnings: list[str]
     recommended_source: str
+    values: PlanValues | None = None
 
 
 class Advisor:
@@ -199,8 +213,11 @@ class Advisor:
         life: np.ndarray,
         previous_after: np.ndarray | None = None,
         config: SiteConfig | None = None,
+        rule: Any = None,
     ) -> Plan:
-        rule = self.rule_for(config)
+        """The plan of ``rule`` (default: this advisor's rule for ``config``) on a state."""
+        if rule is None:
+            rule = self.rule_for(config)
         if rule.uses_history:
             # A private copy per call: such a rule keeps the last stroke's state, and requests
             # run concurrently. A rule without memory is frozen and shared as it is.
@@ -213,6 +230,16 @@ class Advisor:
             plan = decode(np.asarray(plan), life.shape[0])
         return plan
 
+    def baseline_for(self, checkpoint: Checkpoint) -> Any:
+        """The rule a model is compared with: the best of the rules tuned for its site (its
+        manifest's ``site_rules``), else this advisor's rule for the model's site."""
+        tuned = checkpoint.baseline_rule
+        return tuned if tuned is not None else self.rule_for(checkpoint.site_config)
+
+    def uses_history(self, checkpoint: Checkpoint) -> bool:
+        """Whether the model's baseline rule reads the last stroke's wear."""
+        return self.baseline_for(checkpoint).uses_history
+
     def shares_rule(self, checkpoint: Checkpoint) -> bool:
         """True when the checkpoint's feature rule (behind ``rule_plan``/``critic_plan``) is the
         rule this advisor compares with on the checkpoint's site: then one plan of it serves
@@ -220,7 +247,7 @@ class Advisor:
         known = self._same_rule.get(id(checkpoint))
         if known is not None and known[0] is checkpoint:
             return known[1]
-        feature, rule = checkpoint.feature_rule, self.rule_for(checkpoint.site_config)
+        feature, rule = checkpoint.feature_rule, self.baseline_for(checkpoint)
         same = (
             feature is not None
             and not rule.uses_history
@@ -240,9 +267,10 @@ class Advisor:
         previous_after: np.ndarray | None,
     ) -> Advice:
         config = checkpoint.site_config
+        rule = self.baseline_for(checkpoint)
         # The rule's plan once per request: it is the baseline, and where the checkpoint
         # observes the same rule (rule_plan, critic_plan) also part of the observation.
-        rule_plan = self.rule_plan(life, previous_after, config)
+        rule_plan = self.rule_plan(life, previous_after, config, rule)
         if self.shares_rule(checkpoint):
             observation = checkpoint.observe(life, previous_after, rule_plan=rule_plan)
         else:
@@ -289,11 +317,19 @@ class Advisor:
         warnings.extend(scored.warnings)
         do_nothing = score(Plan())
         baseline = score(rule_plan)
-        rule = self.rule_for(config)
-        # Which plan to advise where the two differ: whole held-out episodes say more than this
-        # one stroke's reward, which favours whichever plan waits (module docstring).
-        held_out = held_out_against(checkpoint, rule.name) if scored.plan != baseline.plan else None
-        one_stroke_better = baseline.reward > scored.reward + 1e-12
+        values = None
+        if checkpoint.advises_by_value:
+            q = checkpoint.plan_values(observation, [scored.plan, baseline.plan, Plan()])
+            if q is not None and all(math.isfinite(v) for v in q):
+                values = PlanValues(q[0], q[1], q[2], float(checkpoint.manifest.value_margin))
+            elif q is not None:
+                warnings.append("the critic's values are not finite numbers; left out")
+        differ = scored.plan != baseline.plan
+        # Which plan to advise where the two differ: the critic's values (the discounted
+        # return of each plan, then the model's policy) where the model has them; else whole
+        # held-out episodes, which say more than this one stroke's reward, which favours
+        # whichever plan waits (module docstring).
+        held_out = held_out_against(checkpoint, rule.name) if differ else None
         source = "model"
         if scored.warnings and not baseline.warnings:
             source = "baseline"
@@ -303,7 +339,16 @@ class Advisor:
             warnings.append(
                 f"{held_out.describe()}; where their plans differ the rule's is advised"
             )
-        if one_stroke_better:
+        if differ and values is not None:
+            lead = values.baseline - values.model
+            if lead > values.value_margin:
+                source = "baseline"
+                warnings.append(
+                    f"the critic values the rule-based plan ({rule.name}) at "
+                    f"{values.baseline:.3f}, {lead:.3f} more than this plan's {values.model:.3f} "
+                    f"(the model's margin: {values.value_margin:g})"
+                )
+        elif baseline.reward > scored.reward + 1e-12:
             if source == "model" and held_out is not None and held_out.ci95_low > 0:
                 warnings.append(
                     f"the rule-based plan ({rule.name}) scores {baseline.reward:.4f} on this "
@@ -320,8 +365,9 @@ class Advisor:
             model_plan=scored,
             do_nothing_reward=do_nothing.reward,
             q_value=q_value,
-            baseline_policy=self.rule_name,
+            baseline_policy=rule.name,
             baseline=baseline,
             warnings=warnings,
             recommended_source=source,
+            values=values,
         )

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from tbmsim.actions import Plan
+from tbmsim.actions import Plan, encode_targets
 from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.features import (
@@ -181,6 +182,27 @@ class Checkpoint:
             else:
                 value = nets.critic_forward(obs)
         return float(value.reshape(-1)[0])
+
+
+    @property
+    def advises_by_value(self) -> bool:
+        """True when the recipe trained a critic for this actor and chose a value margin: the
+        service then compares plans by the critic's values (docs/service.md)."""
+        return self.manifest.critic_trained and self.manifest.value_margin is not None
+
+    def plan_values(self, observation: np.ndarray, plans: Sequence[Plan]) -> list[float] | None:
+        """The first critic's Q(s, plan) for each plan, in the canonical encoding the recipe
+        trained it in (:func:`tbmsim.actions.encode_targets`); None without a trained critic
+        or for a critic that scores states only (PPO, A2C)."""
+        nets = self._networks
+        if not self.manifest.critic_trained or not nets.critic_takes_action or not plans:
+            return None
+        obs = self._tensor(observation, self.observation_size, "observation")
+        targets = np.stack([plan.to_targets(self.n_cutters) for plan in plans])
+        actions = torch.as_tensor(encode_targets(targets))
+        with torch.inference_mode():
+            values = nets.critic_forward(torch.cat([obs.expand(len(plans), -1), actions], dim=1))
+        return [float(v) for v in values.reshape(-1)]
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:

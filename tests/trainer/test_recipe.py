@@ -10,7 +10,7 @@ import pytest
 import torch
 import yaml
 
-from tbmsim.actions import Plan, encode
+from tbmsim.actions import Plan, encode, encode_targets
 from tbmsim.checkpoint import load_checkpoint
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import evaluate
@@ -26,7 +26,6 @@ from trainer.recipe.critic import (
 )
 from trainer.recipe.preset import RecipePreset
 from trainer.recipe.run import StageClock
-from trainer.recipe.values import encode_targets
 
 TINY = [
     "rule_episodes=2", "critic_episodes=3", "futures=4", "rollout_horizon=10",

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from tbmsim.actions import LEAVE, Plan, decode_targets
+from tbmsim.actions import LEAVE, Plan, decode_targets, encode_targets
 from tbmsim.checkpoint import Observer
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
@@ -40,23 +40,12 @@ __all__ = [
     "advised_returns",
     "calibrate",
     "drive",
-    "encode_targets",
     "fit_values",
 ]
 
 # Strokes this close to the episode's end are left out of the calibration: their discounted
 # return is cut short by the episode's end (gamma^200 is below 1%).
 CALIBRATION_TAIL = 200
-
-
-def encode_targets(targets: np.ndarray) -> np.ndarray:
-    """Plans as per-cutter targets (B, n) -> the flat encoding (B, n*n), float32."""
-    targets = np.asarray(targets)
-    batch, n = targets.shape
-    action = np.full((batch, n * n), -1.0, dtype=np.float32)
-    rows, cutters = np.nonzero(targets != LEAVE)
-    action[rows, cutters * n + targets[rows, cutters]] = 1.0
-    return action
 
 
 @dataclass

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import asdict
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, status
@@ -19,6 +20,7 @@ from app.schemas import (
     EvaluateRequest,
     Evaluation,
     ModelRef,
+    PlanValues,
     Recommendation,
     RecommendRequest,
 )
@@ -31,9 +33,11 @@ from tbmsim.config import SiteConfig
 router = APIRouter(tags=["recommend"])
 
 
-def resolve_model(registry: ModelRegistry, model_id: str | None) -> Checkpoint:
+def resolve_model(
+    registry: ModelRegistry, model_id: str | None, tbm_id: str | None = None
+) -> Checkpoint:
     try:
-        return registry.get(model_id)
+        return registry.get(model_id, tbm_id)
     except UnknownModelError as err:
         loaded = ", ".join(sorted(registry.current.models)) or "none"
         raise HTTPException(
@@ -46,13 +50,30 @@ def resolve_model(registry: ModelRegistry, model_id: str | None) -> Checkpoint:
         ) from None
 
 
+def served_counts(registry: ModelRegistry) -> str:
+    """The cutter counts the loaded models serve, for a 422: '41 (critic-plan-0), 47 (...)'."""
+    counts = registry.current.cutter_counts()
+    return "; ".join(f"{n} ({', '.join(ids)})" for n, ids in counts.items()) or "none"
+
+
 def check_cutters(
-    life: Sequence[float], blocky_broken: Sequence[int], n_cutters: int, whose: str
+    life: Sequence[float],
+    blocky_broken: Sequence[int],
+    n_cutters: int,
+    whose: str,
+    registry: ModelRegistry | None = None,
 ) -> np.ndarray:
     if len(life) != n_cutters:
+        served = (
+            ""
+            if registry is None
+            else f"; the loaded models serve {served_counts(registry)} cutters: name one in "
+            "'model' or map the tbm_id in TBM_FLEET"
+        )
         raise validation_error(
             ("body", "cutter_life"),
-            f"expected {n_cutters} values ({whose} has {n_cutters} cutters), got {len(life)}",
+            f"expected {n_cutters} values ({whose} has {n_cutters} cutters), got {len(life)}"
+            f"{served}",
             "length_mismatch",
         )
     for k, i in enumerate(blocky_broken):
@@ -65,8 +86,19 @@ def check_cutters(
     return np.asarray(life, dtype=np.float64)
 
 
-def _scored_fields(scored: ScoredPlan, moves: list[dict[str, int]]) -> dict[str, object]:
+def _scored_fields(
+    scored: ScoredPlan, moves: list[dict[str, int]], config: SiteConfig
+) -> dict[str, object]:
+    changed = len(scored.plan.replace) + len(scored.plan.moves)
+    downtime = None
+    if config.entry_minutes is not None and config.cutter_change_minutes is not None:
+        downtime = (
+            config.entry_minutes + changed * config.cutter_change_minutes if scored.enters else 0.0
+        )
     return {
+        "cutters_changed": changed,
+        "downtime_minutes": downtime,
+        "cutter_cost": None if config.cutter_price is None else changed * config.cutter_price,
         "replace": list(scored.plan.replace),
         "move": moves,
         "enter_cutterhead": scored.enters,
@@ -100,15 +132,20 @@ async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np
 )
 async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Recommendation:
     advisor = services.advisor
-    checkpoint = resolve_model(services.registry, body.model)
+    checkpoint = resolve_model(services.registry, body.model, body.tbm_id)
     life = check_cutters(
-        body.cutter_life, body.blocky_broken, checkpoint.n_cutters, f"model {checkpoint.model_id}"
+        body.cutter_life,
+        body.blocky_broken,
+        checkpoint.n_cutters,
+        f"model {checkpoint.model_id}",
+        services.registry,
     )
     previous = None
     # The model (wear_last_stroke) or the baseline rule (wear forecast) may read the last
     # stroke's wear, which needs what this machine's cutters looked like after it.
     if body.tbm_id is not None and (
-        advisor.rule_uses_history or "wear_last_stroke" in checkpoint.manifest.observation_features
+        advisor.uses_history(checkpoint)
+        or "wear_last_stroke" in checkpoint.manifest.observation_features
     ):
         previous = await _previous_state(services.database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
@@ -140,6 +177,8 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
             "estimated_reward": base.reward,
             "warnings": base.warnings,
             "recommended_source": advice.recommended_source,
+            # Kept beside the choice they made (a JSON column: no migration).
+            "values": None if advice.values is None else asdict(advice.values),
         },
         "warnings": warnings,
         "request": body.model_dump(mode="json"),
@@ -148,7 +187,8 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
         pending = services.writer.submit(row)
     except Exception as err:  # noqa: BLE001 - not stored means not answered
         raise _not_stored(err) from None
-    fields = _scored_fields(scored, model_moves)
+    config = checkpoint.site_config
+    fields = _scored_fields(scored, model_moves, config)
     fields["warnings"] = warnings
     # Built while the writer thread commits the row and waits for the disk, not after.
     recommendation = Recommendation(
@@ -158,7 +198,10 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
         do_nothing_reward=advice.do_nothing_reward,
         q_value=q_value,
         recommended_source=advice.recommended_source,
-        baseline=Baseline(policy=advice.baseline_policy, **_scored_fields(base, base_moves)),
+        values=None if advice.values is None else PlanValues(**asdict(advice.values)),
+        baseline=Baseline(
+            policy=advice.baseline_policy, **_scored_fields(base, base_moves, config)
+        ),
         tbm_id=body.tbm_id,
         stroke=body.stroke,
         **fields,
@@ -194,7 +237,10 @@ async def evaluate(body: EvaluateRequest, registry: RegistryDep) -> Evaluation:
     else:
         config = SiteConfig()
         whose = "the default site"
-    life = check_cutters(body.cutter_life, body.blocky_broken, config.n_cutters, whose)
+    life = check_cutters(
+        body.cutter_life, body.blocky_broken, config.n_cutters, whose,
+        registry if model is not None else None,
+    )
     plan = body.to_plan()
     try:
         plan.validate(config.n_cutters)
@@ -205,5 +251,5 @@ async def evaluate(body: EvaluateRequest, registry: RegistryDep) -> Evaluation:
     return Evaluation(
         model=model,
         do_nothing_reward=do_nothing.reward,
-        **_scored_fields(scored, moves_to_json(scored.plan.moves)),
+        **_scored_fields(scored, moves_to_json(scored.plan.moves), config),
     )
