@@ -174,6 +174,9 @@ class Recommendation(BaseModel):
     )
     good_cutters_after: int
     bearing_failure: bool
+    cutters_changed: int = Field(description="As in the baseline (PlanScore).")
+    downtime_minutes: float | None = Field(description="As in the baseline (PlanScore).")
+    cutter_cost: float | None = Field(description="As in the baseline (PlanScore).")
     warnings: list[str] = Field(
         description="Safety findings on the model's plan, and a note when the rule's plan "
         "scores better on this state."

@@ -322,6 +322,9 @@ class Advisor:
             q = checkpoint.plan_values(observation, [scored.plan, baseline.plan, Plan()])
             if q is not None and all(math.isfinite(v) for v in q):
                 values = PlanValues(q[0], q[1], q[2], float(checkpoint.manifest.value_margin))
+                # The recipe's critic learned Q in the plans' canonical encoding, not of the
+                # actor's raw output: the served q_value is that of the plan as advised.
+                q_value = values.model
             elif q is not None:
                 warnings.append("the critic's values are not finite numbers; left out")
         differ = scored.plan != baseline.plan

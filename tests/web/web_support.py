@@ -49,12 +49,12 @@ def _fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
     return model
 
 
-def _manifest_fields(model_id: str) -> dict:
+def _manifest_fields(model_id: str, site: SiteConfig | None = None) -> dict:
     return {
         "model_id": model_id,
         "net_arch": [16],
         "activation": "relu",
-        "site_config": SiteConfig().model_dump(),
+        "site_config": (site or SiteConfig()).model_dump(),
         "preset": {"algorithm": "TD3", "net_arch": [16]},
         "preset_name": "test-tiny",
         "seeds": [0],
@@ -115,15 +115,34 @@ def build_models(root: Path) -> Path:
     return root
 
 
+# The 12.3 m head of sites/12.3m-40k.yaml: 62 cutters on 0.1 m tracks.
+BIG_HEAD = SiteConfig(cutterhead_diameter=12.3, cutter_life=40000)
+
+
+def build_fleet_models(root: Path) -> Path:
+    """``fixed`` (41 cutters, DEFAULT) and ``head-62`` (the 12.3 m head; replaces cutter 61)."""
+    build_models(root)
+    n = BIG_HEAD.n_cutters
+    save_checkpoint(
+        _fixed_plan_model({n - 1: n - 1}, n), root / "head-62", **_manifest_fields("head-62",
+                                                                                 BIG_HEAD)
+    )
+    return root
+
+
 @contextmanager
-def serve(models_dir: Path, database_url: str, api_key: str | None = None) -> Iterator[str]:
-    """uvicorn serving app.main:app on a free loopback port; yields its base URL."""
+def serve(
+    models_dir: Path, database_url: str, api_key: str | None = None, **settings: str
+) -> Iterator[str]:
+    """uvicorn serving app.main:app on a free loopback port; yields its base URL. ``settings``:
+    more TBM_* variables by lower-case name (``fleet="..."`` is TBM_FLEET)."""
     port = free_port()
     env = {
         **os.environ,
         "TBM_MODELS_DIR": str(models_dir),
         "TBM_DATABASE_URL": database_url,
         "TBM_LOG_LEVEL": "WARNING",
+        **{f"TBM_{name.upper()}": value for name, value in settings.items()},
     }
     env.pop("TBM_ACTIVE_MODEL", None)
     env.pop("TBM_API_KEY", None)

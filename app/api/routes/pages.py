@@ -98,6 +98,7 @@ def advisor_page(
             "page": "advisor",
             "models": page_models,
             "active_model": current.active_id,
+            "fleet": current.fleet,
             "machines": machines,
             "api_key_required": settings.api_key is not None,
         },

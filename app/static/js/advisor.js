@@ -262,6 +262,19 @@ function showRecommendation(rec, model, life, blocky) {
   $("reward-rule").textContent = fmt(rec.baseline.estimated_reward);
   $("rule-name").textContent = rec.baseline.policy ? `(${rec.baseline.policy})` : "";
   $("q-value").textContent = rec.q_value === null ? "no critic" : fmt(rec.q_value);
+  // Plans compared by the trained critic's values: the discounted return of each plan here.
+  const values = rec.values || null;
+  $("values-row").hidden = !values;
+  $("plan-values").textContent = values
+    ? `${fmt(values.model)} / ${fmt(values.baseline)} / ${fmt(values.do_nothing)}` +
+      (values.value_margin < 1e8 ? ` (the rule's plan is advised when it leads by over ${values.value_margin})` : "")
+    : "";
+  const stop = (plan) => (typeof plan.downtime_minutes === "number"
+    ? `${plan.cutters_changed} cutters, ${(plan.downtime_minutes / 60).toFixed(2)} h`
+    : `${plan.cutters_changed} cutters`);
+  const priced = typeof rec.cutters_changed === "number";
+  $("downtime-row").hidden = !priced;
+  $("downtime").textContent = priced ? `${stop(rec)} / ${stop(rec.baseline)}` : "";
   const advisesRule = rec.recommended_source === "baseline";
   $("advice-note").hidden = !advisesRule;
   $("advice-note").textContent = advisesRule
@@ -458,6 +471,22 @@ async function sendFeedback(decision) {
 $("state-form").addEventListener("submit", recommend);
 $("cutter-life").addEventListener("input", updateCount);
 $("model").addEventListener("change", updateCount);
+// A TBM the fleet file maps is answered by its own model: the page picks it from the id.
+function pickModelForTbm() {
+  const tbm = $("tbm-id").value.trim();
+  const mapped = (pageData.fleet || {})[tbm];
+  const note = $("fleet-note");
+  if (mapped && models.has(mapped)) {
+    $("model").value = mapped;
+    note.textContent = `TBM ${tbm} is served by model ${mapped} (TBM_FLEET).`;
+    note.hidden = false;
+    updateCount();
+  } else {
+    note.hidden = true;
+  }
+}
+$("tbm-id").addEventListener("input", pickModelForTbm);
+$("tbm-id").addEventListener("change", pickModelForTbm);
 $("load-latest-btn").addEventListener("click", loadLatest);
 $("fill-new-btn").addEventListener("click", () => {
   const model = selectedModel();

@@ -1,5 +1,6 @@
-// The cutterhead drawing: every cutter at its radius (rings in metres), its life as colour and
-// number, broken cutters crossed out, and the plan on top (replace marks, inward arrows).
+// The cutterhead drawing of any head: every cutter at its radius (rings in metres and at every
+// track), its life as colour and number, broken cutters crossed out, and the plan on top
+// (replace marks, inward arrows).
 
 const SVG_NS = "http://www.w3.org/2000/svg";
 const HUB = 60; // drawn radius of the centre: opened up so the central cutters do not overlap
@@ -100,6 +101,11 @@ export function drawCutterhead(svg, { geometry, life, blocky, targets, selected,
     el("circle", { cx: 0, cy: 0, r: scale(m), class: "ring" }, svg);
     const label = el("text", { x: 6, y: -scale(m) - 4, class: "ring-label" }, svg);
     label.textContent = `${m} m`;
+  }
+  // A faint ring at each track's radius, whatever the head: a cutter sits on its track.
+  const tracks = el("g", { class: "tracks" }, svg);
+  for (const radius of new Set(positions.map((p) => p.radius))) {
+    el("circle", { cx: 0, cy: 0, r: scale(radius), class: "track" }, tracks);
   }
   el("circle", { cx: 0, cy: 0, r: HUB, class: "hub" }, svg);
 
