@@ -17,6 +17,7 @@ __all__ = [
     "EvaluationResult",
     "Stat",
     "evaluate",
+    "per_km_figures",
     "run_episode",
     "TRAIN_SEED_BASE",
     "VALIDATION_SEED_BASE",
@@ -77,24 +78,10 @@ class EvaluationResult(BaseModel):
     n_strokes: int = 0
 
     def per_km(self, config: SiteConfig) -> dict[str, float | None]:
-        """A site engineer's figures per km of advance: cutterhead entries, cutters changed
-        (replaced, or moved with a new cutter put in), and, where the site gives them, downtime
-        hours (``entry_minutes``, ``cutter_change_minutes``) and cutter cost
-        (``cutter_price``). Advance: strokes * ``stroke_length``."""
-        km = self.n_strokes * config.stroke_length / 1000.0
-        entries = float(np.mean(self.entries)) / km
-        changed = (self.replaced.mean + self.moved.mean) * self.n_strokes / km
-        downtime = None
-        if config.entry_minutes is not None and config.cutter_change_minutes is not None:
-            minutes = entries * config.entry_minutes + changed * config.cutter_change_minutes
-            downtime = minutes / 60
-        cost = None if config.cutter_price is None else changed * config.cutter_price
-        return {
-            "entries_per_km": entries,
-            "cutters_changed_per_km": changed,
-            "downtime_hours_per_km": downtime,
-            "cutter_cost_per_km": cost,
-        }
+        """:func:`per_km_figures` of these episodes."""
+        return per_km_figures(
+            self.entries_stat.mean, self.replaced.mean + self.moved.mean, self.n_strokes, config
+        )
 
     def table_row(self) -> dict[str, float | str]:
         return {
@@ -108,6 +95,28 @@ class EvaluationResult(BaseModel):
             "entries / episode": self.entries_stat.mean,
             "bearing failures / episode": self.bearing_failures_stat.mean,
         }
+
+
+def per_km_figures(
+    entries_per_episode: float, changed_per_stroke: float, strokes: int, config: SiteConfig
+) -> dict[str, float | None]:
+    """A site engineer's figures per km of advance: cutterhead entries, cutters changed
+    (replaced, or moved with a new cutter put in), and, where the site gives them, downtime
+    hours (``entry_minutes``, ``cutter_change_minutes``) and cutter cost (``cutter_price``).
+    Advance: ``strokes`` * ``stroke_length`` per episode."""
+    km = strokes * config.stroke_length / 1000.0
+    entries = entries_per_episode / km
+    changed = changed_per_stroke * strokes / km
+    downtime = None
+    if config.entry_minutes is not None and config.cutter_change_minutes is not None:
+        downtime = (entries * config.entry_minutes + changed * config.cutter_change_minutes) / 60
+    cost = None if config.cutter_price is None else changed * config.cutter_price
+    return {
+        "entries_per_km": entries,
+        "cutters_changed_per_km": changed,
+        "downtime_hours_per_km": downtime,
+        "cutter_cost_per_km": cost,
+    }
 
 
 @dataclass

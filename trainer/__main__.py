@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
 
     results = sub.add_parser(
-        "results", help="the README's Table-3 comparison of several models and every rule"
+        "results", help="held-out comparison of models and their sites' rules, a table per site"
     )
     results.add_argument("models", nargs="+", help="checkpoint folders or model ids")
     results.add_argument("--episodes", type=positive_int, default=100,
@@ -70,6 +70,11 @@ def build_parser() -> argparse.ArgumentParser:
     results.add_argument("--seed", type=non_negative_int, default=None,
                          help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
     results.add_argument("--out", type=Path, default=None, help="also write the table here")
+    results.add_argument(
+        "--from-manifests", action="store_true",
+        help="table the held-out evaluation each manifest stores (same seeds, same code) "
+        "instead of playing the episodes again",
+    )
 
     evaluate = sub.add_parser("evaluate", help="a checkpoint vs the rule-based policies (Table 3)")
     evaluate.add_argument("model", help="checkpoint folder, or a model id under models/")
@@ -299,11 +304,18 @@ def _run_evaluate(args: argparse.Namespace, argv: list[str]) -> int:
 
 def _run_results(args: argparse.Namespace, argv: list[str]) -> int:
     from tbmsim.evaluation import TEST_SEED_BASE
-    from trainer.results import results_markdown
+    from trainer.results import ResultsError, results_markdown
 
     checkpoints = [resolve_model(m) for m in args.models]
     seed = TEST_SEED_BASE if args.seed is None else args.seed
-    table = results_markdown(checkpoints, episodes=args.episodes, seed=seed)
+    try:
+        table = results_markdown(
+            checkpoints, episodes=args.episodes, seed=seed, from_manifests=args.from_manifests
+        )
+    except ResultsError as err:
+        from trainer.training import TrainerError
+
+        raise TrainerError(str(err)) from None
     print(table)
     if args.out is not None:
         # Sections other commands keep in the same file (between "<!-- begin NAME -->" and

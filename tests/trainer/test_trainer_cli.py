@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from tbmsim.checkpoint import load_checkpoint
+from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from trainer.__main__ import main
 from trainer.agents import rebuild_sb3_model
@@ -246,13 +247,37 @@ def test_results_writes_the_table_3_comparison(td3_model, capsys, tmp_path):
     out.write_text("<!-- written by: an older table -->\n| old |\n\n" + section)
     assert main(["results", str(td3_model), "--episodes", "2", "--out", str(out)]) == 0
     table = capsys.readouterr().out
-    assert table.startswith("| policy | mean reward |")
-    assert "cli-td3 (TD3)" in table and f"{best_rule().name} (best rule)" in table
-    assert "paper's TD3 (Table 3, its own code) | 945 |" in table
+    assert table.startswith("## A 1 m cutterhead: 5 cutters, 400,000 m cutter life, 1.8 m strokes")
+    assert "| policy | mean reward |" in table and "| downtime h / km |" in table
+    site = load_checkpoint(td3_model).site_config
+    assert "cli-td3 (TD3)" in table and f"{best_rule(config=site).name} (best rule)" in table
+    # The paper's Table 3 is quoted on the paper's own machine only.
+    assert "paper's TD3" not in table
     written = out.read_text()
     assert written.startswith("<!-- written by: python -m trainer results ")
     assert table.strip() in written
     assert "| old |" not in written and written.endswith(section), "other sections are kept"
+
+
+def test_results_reads_manifests_and_quotes_the_paper_on_its_machine(td3_model, small_site_file,
+                                                                    tmp_path, capsys):
+    """--from-manifests tables the stored evaluation, which is what playing the same seeds
+    again gives; a model without one is refused in one line."""
+    from trainer.results import site_section
+
+    assert main(["results", str(td3_model), "--episodes", "2"]) == 0
+    played = capsys.readouterr().out
+    assert main(["results", str(td3_model), "--from-manifests"]) == 0
+    assert capsys.readouterr().out == played
+    assert main(_train_args("TD3", small_site_file, tmp_path, "unevaluated")) == 0
+    capsys.readouterr()
+    assert main(["results", str(tmp_path / "unevaluated"), "--from-manifests"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unevaluated: its manifest has no held-out evaluation" in err[0]
+    checkpoint = load_checkpoint(td3_model)
+    table = site_section(SiteConfig(), [checkpoint], [checkpoint.manifest.evaluation])
+    assert table.startswith("## The default site (the paper's machine): 41 cutters")
+    assert "paper's TD3 (Table 3, its own code) | 945 |" in table
 
 
 def test_validation_curve_is_on_disk_after_every_evaluation(small_site, tmp_path):
