@@ -1,5 +1,6 @@
-"""The checkpoints in ``models/`` load as the service loads them, and the default one carries
-the held-out comparison against the repo's best rule that the service and the page quote."""
+"""The checkpoints in ``models/`` load as the service loads them, each was made by ``python -m
+trainer train``, and each site model carries the held-out comparison against its own site's
+tuned best rule that the service and the page quote."""
 
 from __future__ import annotations
 
@@ -20,13 +21,40 @@ def test_every_shipped_checkpoint_loads():
     assert set(loaded) == {p.parent.name for p in MODELS.glob("*/manifest.json")}
 
 
-def test_the_default_is_evaluated_against_todays_best_rule():
+def test_every_shipped_model_is_made_by_the_trainer():
+    loaded, _ = scan_models(MODELS)
+    for model_id, checkpoint in loaded.items():
+        manifest = checkpoint.manifest
+        assert manifest.command[:4] == ["python", "-m", "trainer", "train"], model_id
+        assert "research" not in " ".join(manifest.command), model_id
+        assert (MODELS / model_id / "command.txt").read_text().split()[:4] == manifest.command[:4]
+
+
+def test_each_recipe_model_beats_its_own_sites_rule():
+    """The site recipe's models: measured against the best rule tuned for their own site, on
+    100 held-out seeds, paired, with the 95% interval above 0; the critic for the actor is
+    trained, so the service answers with values."""
+    loaded, _ = scan_models(MODELS)
+    recipe_models = {k: c for k, c in loaded.items() if c.manifest.recipe is not None}
+    assert "critic-plan-0" in recipe_models and len(recipe_models) >= 4
+    for model_id, checkpoint in recipe_models.items():
+        manifest = checkpoint.manifest
+        paired = manifest.evaluation.paired_difference
+        assert paired.versus == checkpoint.baseline_rule.name, model_id
+        assert paired.n == 100 and paired.ci95_low > 0, (model_id, paired)
+        assert manifest.critic_trained and manifest.value_margin is not None, model_id
+        assert set(manifest.stage_seconds) == {"rules", "critic", "actor", "values", "evaluate"}
+        limit = 45 if checkpoint.n_cutters > 60 else 30
+        assert sum(manifest.stage_seconds.values()) / 60 <= limit, model_id
+
+
+def test_the_default_is_evaluated_against_its_sites_best_rule():
     loaded, _ = scan_models(MODELS)
     default = (MODELS / "DEFAULT").read_text(encoding="utf-8").strip()
     assert default in loaded
     checkpoint = loaded[default]
     paired = checkpoint.manifest.evaluation.paired_difference
-    rule = best_rule(config=checkpoint.site_config)
+    rule = checkpoint.baseline_rule or best_rule(config=checkpoint.site_config)
     assert paired.versus == rule.name and paired.n >= 100
     # It answers a request the way the service asks it: observe, predict, decode.
     life = np.ones(checkpoint.n_cutters)
@@ -71,10 +99,11 @@ def test_the_service_advises_the_default_where_it_overrules_the_rule(tmp_path):
     assert body["replace"] == list(model_plan.replace)
     assert body["baseline"]["replace"] == list(checkpoint.feature_rule(life).replace)
     assert body["replace"] != body["baseline"]["replace"]
-    assert body["recommended_source"] == "model"
-    if body["baseline"]["estimated_reward"] > body["estimated_reward"]:
-        # The rule's plan wins this one stroke; the operator is told why the model's stands.
-        assert any("this plan is advised" in w for w in body["warnings"])
+    # Its critic's values decide, by the margin chosen on validation seeds.
+    values = body["values"]
+    assert values["value_margin"] == checkpoint.manifest.value_margin
+    lead = values["baseline"] - values["model"]
+    assert body["recommended_source"] == ("baseline" if lead > values["value_margin"] else "model")
 
 
 def test_the_advisor_asks_the_default_rule_once_per_request(monkeypatch):

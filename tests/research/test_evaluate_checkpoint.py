@@ -8,7 +8,7 @@ from pathlib import Path
 
 from research.experiments.evaluate_checkpoint import main
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "clone-rule-plan-0"
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "critic-plan-0"
 
 
 def test_a_feature_checkpoint_is_evaluated_through_its_observation(tmp_path):
@@ -16,7 +16,7 @@ def test_a_feature_checkpoint_is_evaluated_through_its_observation(tmp_path):
     main([str(DEFAULT_MODEL), "--episodes", "2", "--bearing-check-mode", "code", "--out", str(out)])
     report = json.loads(out.read_text())
     assert report["site_overrides"] == {"bearing_check_mode": "code"}
-    assert report["agent"]["policy"] == "clone-rule-plan-0"
+    assert report["agent"]["policy"] == "critic-plan-0"
     # It reproduces the urgency rule: on two episodes the paired difference is tiny.
     paired = report["paired_agent_minus"]["urgency(horizon=50, urgency=4, span_bonus=25)"]
     assert abs(paired["mean"]) < 0.5

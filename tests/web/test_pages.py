@@ -237,8 +237,9 @@ def test_models_page_names_the_rule_and_the_critic_a_model_observes(tmp_path):
         f"<dt>Candidate critic</dt><dd>8 candidate families, margin 0.01, reads cutter_life, "
         f"rule_plan, strokes_left (critic.pt, sha256 {manifest.feature_critic.weights_sha256[:12]})"
     ) in detail
-    plain = re.search(r'<section class="card model-detail" id="model-bc-urgency-0">.*?</section>',
-                      html, re.S).group(0)
+    plain = re.search(
+        r'<section class="card model-detail" id="model-td3-cpu-default">.*?</section>', html, re.S
+    ).group(0)
     assert "Feature rule" not in plain and "Candidate critic" not in plain
 
 
