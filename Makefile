@@ -41,9 +41,13 @@ bench: $(STAMP)
 rules: $(STAMP)
 	$(PY) -m tbmsim evaluate-rules --episodes 100
 
-# The README's Table-3 comparison (several minutes on 2 cores).
+# The held-out comparison of every shipped model, one table per site (docs/results.md). The
+# stored evaluations of the manifests (the same seeds and code as `python -m trainer evaluate`);
+# `make results RESULTS_ARGS=` plays all the episodes again (about 15 minutes on 2 cores).
+SHIPPED_MODELS := critic-plan-0 td3-cpu-default site-9.4m-250k site-10m-300k site-12.3m-40k
+RESULTS_ARGS ?= --from-manifests
 results: $(STAMP)
-	$(PY) -m trainer results critic-plan-0 clone-rule-plan-0 bc-urgency-0 td3-cpu-default --episodes 100 --out docs/results.md
+	$(PY) -m trainer results $(SHIPPED_MODELS) --episodes 100 $(RESULTS_ARGS) --out docs/results.md
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
