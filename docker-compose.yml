@@ -48,6 +48,8 @@ services:
       TBM_LOG_LEVEL: ${TBM_LOG_LEVEL:-INFO}
       # A site's own tuned rule settings: a path inside the container (mount the file).
       TBM_RULE_SETTINGS: ${TBM_RULE_SETTINGS:-}
+      # A path inside the container, e.g. /srv/models/fleet.yaml (TBM id -> model id).
+      TBM_FLEET: ${TBM_FLEET:-}
     volumes:
       - ./models:/srv/models:ro
       - recommender-data:/srv/data
@@ -83,6 +85,8 @@ services:
       TBM_LOG_LEVEL: ${TBM_LOG_LEVEL:-INFO}
       # A site's own tuned rule settings: a path inside the container (mount the file).
       TBM_RULE_SETTINGS: ${TBM_RULE_SETTINGS:-}
+      # A path inside the container, e.g. /srv/models/fleet.yaml (TBM id -> model id).
+      TBM_FLEET: ${TBM_FLEET:-}
     depends_on:
       postgres:
         condition: service_healthy
