@@ -16,6 +16,10 @@ from tbmsim.actions import Plan, plan_from_json
 
 MAX_CUTTERS = 1024
 MAX_TEXT = 2000
+# Bounds far outside any TBM (a few to 20 mm/rev, up to about 30,000 kN) that still refuse
+# unit mistakes by orders of magnitude.
+MAX_PENETRATION = 1000.0
+MAX_THRUST = 1e6
 
 Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
 CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
@@ -89,8 +93,31 @@ class RecommendRequest(_Body):
         max_length=MAX_CUTTERS,
         description="Cutters that blocky rock broke in the last stroke (bearing-failure term).",
     )
-    tbm_id: TbmId | None = Field(None, description="Which machine; links successive strokes.")
-    stroke: int | None = Field(None, ge=0, le=10**9, description="Stroke number, for the record.")
+    tbm_id: TbmId | None = Field(
+        None,
+        description="Which machine; links successive strokes. With `stroke` it keys the "
+        "machine's ledger: a retry of a stored (tbm_id, stroke) with the same body gets the "
+        "stored answer, a different body or a stroke below the machine's latest a 409. A new "
+        "drive or a reset stroke counter starts under a new tbm_id.",
+    )
+    stroke: int | None = Field(
+        None, ge=0, le=10**9, description="The machine's stroke counter; never goes back."
+    )
+    penetration: float | None = Field(
+        None,
+        gt=0.0,
+        le=MAX_PENETRATION,
+        allow_inf_nan=False,
+        description="Mean penetration (mm per cutterhead revolution) of the stroke just bored, "
+        "the one whose wear cutter_life shows; read by `trainer calibrate`.",
+    )
+    thrust: float | None = Field(
+        None,
+        ge=0.0,
+        le=MAX_THRUST,
+        allow_inf_nan=False,
+        description="Mean cutterhead thrust (kN) of that stroke, for the record.",
+    )
 
     @field_validator("blocky_broken")
     @classmethod
@@ -210,6 +237,14 @@ class FeedbackCreate(_Body):
     )
     operator: Annotated[str | None, NoNul] = Field(None, max_length=200)
     comment: Annotated[str | None, NoNul] = Field(None, max_length=MAX_TEXT)
+    corrects: int | None = Field(
+        None,
+        ge=1,
+        le=2**31 - 1,
+        description="The id of the recommendation's current decision that this one corrects. "
+        "A recommendation has one decision; a second without `corrects` is a 409. Both stay in "
+        "the history; the correction is the current one.",
+    )
 
     # A field validator (not a model validator) so that the error names ``performed``.
     @field_validator("performed")
@@ -235,6 +270,7 @@ class FeedbackRead(BaseModel):
     created_at: datetime
     tbm_id: str | None
     model_id: str
+    corrects: int | None = Field(description="The earlier decision this one supersedes.")
 
 
 class FeedbackPage(BaseModel):
@@ -322,3 +358,25 @@ class Readiness(BaseModel):
 
 class ErrorMessage(BaseModel):
     detail: str
+
+
+class StrokeConflict(BaseModel):
+    """409 of ``POST /recommend``: the key is stored with another body, or the stroke is below
+    the machine's latest."""
+
+    detail: str
+    tbm_id: str
+    stroke: int = Field(description="The stroke the request sent.")
+    recommendation_id: str = Field(
+        description="The stored recommendation it collides with: the one of this key, or of the "
+        "machine's latest stroke."
+    )
+    latest_stroke: int = Field(description="The machine's latest stored stroke.")
+
+
+class DecisionConflict(BaseModel):
+    """409 of ``POST /feedback``: the recommendation has a decision that the request does not
+    correct."""
+
+    detail: str
+    current: FeedbackRead = Field(description="The recommendation's current decision.")

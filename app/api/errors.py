@@ -13,6 +13,7 @@ from fastapi import FastAPI, Request, status
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.schemas import ErrorMessage
@@ -26,6 +27,19 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
 
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {code: ERROR_RESPONSES[code] for code in codes}
+
+
+def conflict_response(model: type[BaseModel], description: str) -> dict[int | str, Any]:
+    return {409: {"model": model, "description": description}}
+
+
+class ConflictError(Exception):
+    """A 409 whose body is ``body`` (a schema with ``detail`` and what the request collided
+    with), not FastAPI's ``{"detail": ...}`` alone."""
+
+    def __init__(self, body: BaseModel) -> None:
+        super().__init__(getattr(body, "detail", "conflict"))
+        self.body = body
 
 
 def field_name(loc: Sequence[Any]) -> str:
@@ -79,6 +93,14 @@ async def on_http_error(request: Request, exc: Exception) -> Response:
     return await http_exception_handler(request, exc)
 
 
+async def on_conflict(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ConflictError)
+    return JSONResponse(
+        status_code=status.HTTP_409_CONFLICT, content=exc.body.model_dump(mode="json")
+    )
+
+
 def install(app: FastAPI) -> None:
+    app.add_exception_handler(ConflictError, on_conflict)
     app.add_exception_handler(RequestValidationError, on_validation_error)
     app.add_exception_handler(StarletteHTTPException, on_http_error)

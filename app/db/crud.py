@@ -78,6 +78,73 @@ def previous_life_after(
     return apply_plan(np.asarray(last.cutter_life, dtype=np.float64), plan).state
 
 
+def _ledger_position() -> Select[Any]:
+    tbm_id, stroke = bindparam("tbm_id"), bindparam("stroke")
+    latest = (
+        select(func.max(Recommendation.stroke))
+        .where(Recommendation.tbm_id == tbm_id)
+        .scalar_subquery()
+    )
+    stored = (
+        select(Recommendation.id)
+        .where(Recommendation.tbm_id == tbm_id, Recommendation.stroke == stroke)
+        .scalar_subquery()
+    )
+    # Two index seeks on (tbm_id, stroke) in one round trip.
+    return select(latest.label("latest_stroke"), stored.label("stored_id"))
+
+
+_LEDGER_POSITION = _ledger_position()
+
+
+@dataclass(frozen=True)
+class LedgerPosition:
+    """Where a request's (tbm_id, stroke) falls in the machine's ledger."""
+
+    latest_stroke: int | None
+    """The machine's highest stored stroke (None: no keyed row yet)."""
+    stored_id: str | None
+    """The recommendation stored under this key, if any."""
+
+
+@dataclass(frozen=True)
+class StoredStroke:
+    recommendation_id: str
+    stroke: int | None
+    request: dict[str, Any]
+    answer: dict[str, Any] | None
+
+
+def ledger_position(session: Session | Connection, tbm_id: str, stroke: int) -> LedgerPosition:
+    row = session.execute(_LEDGER_POSITION, {"tbm_id": tbm_id, "stroke": stroke}).one()
+    return LedgerPosition(row.latest_stroke, row.stored_id)
+
+
+def stored_stroke(
+    session: Session | Connection, tbm_id: str, stroke: int
+) -> StoredStroke | None:
+    """The recommendation stored under (tbm_id, stroke), with its request and answer."""
+    row = session.execute(
+        select(
+            Recommendation.id, Recommendation.stroke, Recommendation.request, Recommendation.answer
+        ).where(Recommendation.tbm_id == tbm_id, Recommendation.stroke == stroke)
+    ).first()
+    if row is None:
+        return None
+    return StoredStroke(row.id, row.stroke, row.request, row.answer)
+
+
+def current_decision(session: Session, recommendation_id: str) -> Feedback | None:
+    """The decision in force on a recommendation: the end of its chain of corrections, which
+    is its newest feedback (a correction is always stored after what it corrects)."""
+    return session.scalars(
+        select(Feedback)
+        .where(Feedback.recommendation_id == recommendation_id)
+        .order_by(Feedback.id.desc())
+        .limit(1)
+    ).first()
+
+
 @dataclass(frozen=True)
 class FeedbackFilter:
     recommendation_id: str | None = None

@@ -1,6 +1,11 @@
 """Tables of the recommender service: every recommendation with its request, and the operator's
-feedback on it. The trainer's ``retrain`` reads these rows (``GET /feedback/export``'s, or
-straight from these tables through its own small reader), so column names are a contract.
+feedback on it. The trainer's ``retrain`` and ``calibrate`` read these rows (``GET
+/feedback/export``'s, or straight from these tables through its own small reader), so column
+names are a contract.
+
+A machine's stream is a ledger: ``(tbm_id, stroke)`` is unique (a retried request finds its
+stored answer, ``answer``), and a recommendation has one current decision: the feedback that no
+later feedback ``corrects`` (a correction names the one it supersedes; both stay).
 
 JSON columns hold plain lists/dicts: ``move`` and ``performed.move`` are lists of
 ``{"from": i, "to": j}``; ``performed`` is ``{"replace": [...], "move": [...]}`` or null.
@@ -22,6 +27,7 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    text,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -74,8 +80,13 @@ class Recommendation(Base):
     """One answer of ``POST /recommend``, stored with the validated request it answered."""
 
     __tablename__ = "recommendations"
-    # The machine's latest recommendation is read on every request.
-    __table_args__ = (Index("ix_recommendations_tbm_id_created_at", "tbm_id", "created_at"),)
+    __table_args__ = (
+        # The machine's latest recommendation is read on every request.
+        Index("ix_recommendations_tbm_id_created_at", "tbm_id", "created_at"),
+        # The ledger's key; rows without a tbm_id or a stroke are outside it (NULLs are
+        # distinct in a unique index on SQLite and PostgreSQL alike).
+        Index("uq_recommendations_tbm_id_stroke", "tbm_id", "stroke", unique=True),
+    )
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_recommendation_id)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utc_now, index=True)
@@ -93,6 +104,12 @@ class Recommendation(Base):
     baseline: Mapped[dict[str, Any]] = mapped_column(JSON)
     warnings: Mapped[list[str]] = mapped_column(JSON)
     request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # What the TBM logged for the stroke it just bored (mm per revolution, kN); also in request.
+    penetration: Mapped[float | None] = mapped_column(Float)
+    thrust: Mapped[float | None] = mapped_column(Float)
+    # The answer as sent (JSON), so that a retry gets it back unchanged; null on rows stored
+    # before revision 0003.
+    answer: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
     feedback: Mapped[list[Feedback]] = relationship(
         back_populates="recommendation", order_by="Feedback.id"
@@ -107,6 +124,16 @@ class Feedback(Base):
         CheckConstraint(
             "decision IN ('accepted', 'rejected', 'modified')", name="ck_feedback_decision"
         ),
+        # One first decision per recommendation, and each decision corrected at most once: so
+        # the decisions on a recommendation are one chain and the current one is its end.
+        Index(
+            "uq_feedback_first_decision",
+            "recommendation_id",
+            unique=True,
+            sqlite_where=text("corrects IS NULL"),
+            postgresql_where=text("corrects IS NULL"),
+        ),
+        Index("uq_feedback_corrects", "corrects", unique=True),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
@@ -118,5 +145,9 @@ class Feedback(Base):
     operator: Mapped[str | None] = mapped_column(String(200))
     comment: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utc_now, index=True)
+    # The earlier decision on the same recommendation that this one supersedes.
+    corrects: Mapped[int | None] = mapped_column(
+        Integer, ForeignKey("feedback.id", name="fk_feedback_corrects")
+    )
 
     recommendation: Mapped[Recommendation] = relationship(back_populates="feedback")

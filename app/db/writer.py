@@ -13,9 +13,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import queue
+import sqlite3
 import threading
 from concurrent.futures import Future
 from typing import Any
+
+from sqlalchemy.exc import IntegrityError
 
 from app.db.models import Recommendation
 from app.db.session import Database
@@ -29,6 +32,19 @@ _INSERT = Recommendation.__table__.insert()
 
 class WriterStoppedError(RuntimeError):
     pass
+
+
+class StrokeTakenError(RuntimeError):
+    """The row's (tbm_id, stroke) was stored by another request while this one was advised."""
+
+    def __init__(self, tbm_id: str, stroke: int) -> None:
+        super().__init__(f"stroke {stroke} of {tbm_id!r} is stored already")
+        self.tbm_id = tbm_id
+        self.stroke = stroke
+
+
+def _keyed(row: dict[str, Any]) -> bool:
+    return row.get("tbm_id") is not None and row.get("stroke") is not None
 
 
 class RecommendationWriter:
@@ -89,13 +105,20 @@ class RecommendationWriter:
     def _commit(self, batch: list[tuple[dict[str, Any], Future[None]]]) -> None:
         try:
             self._insert([row for row, _ in batch])
-        except Exception:  # noqa: BLE001 - retried one by one so one bad row fails alone
+        except Exception as err:  # noqa: BLE001 - retried one by one so one bad row fails alone
             if len(batch) > 1:
                 for item in batch:
                     self._commit([item])
                 return
-            log.exception("cannot store recommendation %s", batch[0][0].get("id"))
-            batch[0][1].set_exception(RuntimeError("the recommendation could not be stored"))
+            row, done = batch[0]
+            if _keyed(row) and isinstance(err, IntegrityError | sqlite3.IntegrityError):
+                # Another request (this process or another worker) stored the key first: the
+                # route reads what is stored and answers a replay or a 409.
+                log.info("stroke %s of %s is stored already", row["stroke"], row["tbm_id"])
+                done.set_exception(StrokeTakenError(row["tbm_id"], row["stroke"]))
+                return
+            log.exception("cannot store recommendation %s", row.get("id"))
+            done.set_exception(RuntimeError("the recommendation could not be stored"))
             return
         for _, done in batch:
             done.set_result(None)

@@ -90,13 +90,14 @@ def test_bad_feedback_is_422_naming_the_field(client, extra, field, rule):
 
 
 def test_filters_and_paging(client):
-    recs = {tbm: _recommend(client, tbm_id=tbm) for tbm in ("A", "B")}
+    # One decision per recommendation (issue 15): each of the 7 on its own recommendation.
+    recs = [_recommend(client, tbm_id="A" if i % 2 else "B") for i in range(7)]
     other_model = _recommend(client, tbm_id="A", model="small-replace")
     for i in range(7):
         client.post(
             "/feedback",
             json={
-                "recommendation_id": recs["A" if i % 2 else "B"],
+                "recommendation_id": recs[i],
                 "decision": "accepted" if i < 5 else "rejected",
                 "operator": f"op{i % 3}",
             },
@@ -117,8 +118,8 @@ def test_filters_and_paging(client):
     assert client.get("/feedback", params={"decision": "rejected"}).json()["total"] == 3
     assert client.get("/feedback", params={"model_id": "small-replace"}).json()["total"] == 1
     assert client.get("/feedback", params={"operator": "op0"}).json()["total"] == 3
-    by_rec = client.get("/feedback", params={"recommendation_id": recs["B"]}).json()
-    assert by_rec["total"] == 4
+    by_rec = client.get("/feedback", params={"recommendation_id": recs[2]}).json()
+    assert by_rec["total"] == 1 and by_rec["items"][0]["operator"] == "op2"
     combined = client.get("/feedback", params={"tbm_id": "A", "decision": "accepted"}).json()
     assert combined["total"] == 2
 
@@ -213,7 +214,7 @@ def test_previous_state_follows_the_operators_feedback(client):
         # No feedback: the recommended plan (replace cutter 4) was carried out.
         after = crud.previous_life_after(session, "H", SMALL_N)
         assert after.tolist() == [0.5, 0.5, 0.5, 0.5, 1.0]
-    client.post("/feedback", json={"recommendation_id": rec, "decision": "rejected"})
+    first = client.post("/feedback", json={"recommendation_id": rec, "decision": "rejected"})
     with database.reading() as session:
         assert crud.previous_life_after(session, "H", SMALL_N).tolist() == [0.5] * SMALL_N
     client.post(
@@ -222,6 +223,7 @@ def test_previous_state_follows_the_operators_feedback(client):
             "recommendation_id": rec,
             "decision": "modified",
             "performed": {"replace": [0], "move": [{"from": 3, "to": 1}]},
+            "corrects": first.json()["id"],
         },
     )
     with database.reading() as session:

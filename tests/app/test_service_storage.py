@@ -51,7 +51,7 @@ def test_migration_creates_exactly_the_models_tables(storage_url):
             )
             assert compare_metadata(context, Base.metadata) == []
             revision = conn.execute(text(f"SELECT version_num FROM {VERSION_TABLE}")).scalar()
-            assert revision == "0002"
+            assert revision == "0003"
     finally:
         database.dispose()
 
@@ -168,13 +168,14 @@ def test_sqlite_folder_is_created(tmp_path):
 
 def test_concurrent_feedback_writes_lose_nothing(make_client, storage_url):
     client = make_client(database_url=storage_url)
+    threads, per_thread = 8, 25
+    # One decision per recommendation (issue 15): each write answers a recommendation of its own.
     recs = [
         client.post(
             "/recommend", json={"cutter_life": [0.5] * SMALL_N, "model": "small-replace"}
         ).json()["recommendation_id"]
-        for _ in range(4)
+        for _ in range(threads * per_thread)
     ]
-    threads, per_thread = 8, 25
 
     def write(worker: int) -> list[int]:
         statuses = []
@@ -182,7 +183,7 @@ def test_concurrent_feedback_writes_lose_nothing(make_client, storage_url):
             response = client.post(
                 "/feedback",
                 json={
-                    "recommendation_id": recs[(worker + i) % len(recs)],
+                    "recommendation_id": recs[worker * per_thread + i],
                     "decision": "accepted",
                     "operator": f"w{worker}",
                     "comment": str(i),
@@ -232,6 +233,9 @@ def _row(rec_id: str, **fields) -> dict:
         "baseline": {},
         "warnings": [],
         "request": {},
+        "penetration": None,
+        "thrust": None,
+        "answer": None,
     }
     return {**values, **fields}
 
@@ -256,15 +260,17 @@ def test_the_sqlite_writer_stores_exactly_what_a_core_insert_stores(tmp_path):
     try:
         writer.store(_row("driver", **content))
         with database.write_connection() as conn:
-            conn.execute(_INSERT, [_row("core", **content)])
+            # Another stroke: (tbm_id, stroke) is the ledger's unique key.
+            conn.execute(_INSERT, [_row("core", **{**content, "stroke": 8})])
     finally:
         writer.close()
         database.dispose()
     with sqlite3.connect(path) as raw:
         raw.row_factory = sqlite3.Row
         stored = {r["id"]: dict(r) for r in raw.execute("SELECT * FROM recommendations")}
-    assert {k: v for k, v in stored["driver"].items() if k != "id"} == {
-        k: v for k, v in stored["core"].items() if k != "id"
+    assert stored["driver"]["stroke"] == 7 and stored["core"]["stroke"] == 8
+    assert {k: v for k, v in stored["driver"].items() if k not in ("id", "stroke")} == {
+        k: v for k, v in stored["core"].items() if k not in ("id", "stroke")
     }
     # Read back through the ORM, the row is what was sent.
     reread = Database(f"sqlite:///{path}")

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import uuid
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 
 import optuna
@@ -15,10 +17,20 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from database_support import BACKENDS, fresh_database_url, legacy_service_database
-from sqlalchemy import create_engine, inspect, select, text
-from sqlalchemy.orm import Session
+from sqlalchemy import (
+    JSON,
+    Float,
+    Integer,
+    String,
+    column,
+    create_engine,
+    inspect,
+    select,
+    table,
+    text,
+)
 
-from app.db.models import Base, Feedback, Recommendation
+from app.db.models import Base, Feedback, Recommendation, UTCDateTime
 from app.db.session import (
     LEGACY_VERSION_TABLE,
     VERSION_TABLE,
@@ -35,23 +47,45 @@ def fresh_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
         yield url
 
 
+# The tables as revisions 0001/0002 made them: the ORM models have the columns of the head.
+_LEGACY_RECOMMENDATIONS = table(
+    "recommendations",
+    column("id", String), column("created_at", UTCDateTime()), column("tbm_id", String),
+    column("stroke", Integer), column("model_id", String), column("algorithm", String),
+    *(column(name, JSON) for name in (
+        "cutter_life", "blocky_broken", "replace", "move", "baseline", "warnings", "request",
+    )),
+    column("estimated_reward", Float), column("do_nothing_reward", Float),
+)
+_LEGACY_FEEDBACK = table(
+    "feedback",
+    column("id", Integer), column("recommendation_id", String), column("decision", String),
+    column("operator", String), column("comment", String), column("created_at", UTCDateTime()),
+)
+
+
 def _add_rows(url: str) -> tuple[str, int]:
     engine = make_engine(url)
     try:
-        with Session(engine) as session, session.begin():
-            recommendation = Recommendation(
-                model_id="m", algorithm="TD3", tbm_id="tbm-1", stroke=7,
-                cutter_life=[1.0, 0.25], blocky_broken=[1], replace=[1], move=[],
-                estimated_reward=0.5, do_nothing_reward=0.25, baseline={}, warnings=[],
-                request={"cutter_life": [1.0, 0.25]},
+        with engine.begin() as conn:
+            rec_id = str(uuid.uuid4())
+            conn.execute(
+                _LEGACY_RECOMMENDATIONS.insert().values(
+                    id=rec_id, created_at=datetime.now(UTC), tbm_id="tbm-1", stroke=7,
+                    model_id="m", algorithm="TD3", cutter_life=[1.0, 0.25], blocky_broken=[1],
+                    replace=[1], move=[], estimated_reward=0.5, do_nothing_reward=0.25,
+                    baseline={}, warnings=[], request={"cutter_life": [1.0, 0.25]},
+                )
             )
-            session.add(recommendation)
-            session.flush()
-            feedback = Feedback(recommendation_id=recommendation.id, decision="accepted",
-                                operator="op", comment="kept")
-            session.add(feedback)
-            session.flush()
-            return recommendation.id, feedback.id
+            feedback_id = conn.execute(
+                _LEGACY_FEEDBACK.insert()
+                .values(
+                    recommendation_id=rec_id, decision="accepted", operator="op",
+                    comment="kept", created_at=datetime.now(UTC),
+                )
+                .returning(_LEGACY_FEEDBACK.c.id)
+            ).scalar_one()
+            return rec_id, feedback_id
     finally:
         engine.dispose()
 
@@ -85,7 +119,7 @@ def _schema_matches_models(url: str) -> None:
         engine.dispose()
 
 
-@pytest.mark.parametrize("revision", ["0001", "0002"])
+@pytest.mark.parametrize("revision", ["0001", "0003"])
 def test_a_database_migrated_before_upgrades_in_place_with_its_rows(fresh_url, revision):
     legacy_service_database(fresh_url, revision)
     assert _revision(fresh_url, LEGACY_VERSION_TABLE) == [revision]
@@ -101,7 +135,7 @@ def test_a_database_migrated_before_upgrades_in_place_with_its_rows(fresh_url, r
     finally:
         database.dispose()
 
-    assert _revision(fresh_url, VERSION_TABLE) == ["0002"]
+    assert _revision(fresh_url, VERSION_TABLE) == ["0003"]
     # alembic_version held only the service's revision: it is gone, free for Optuna.
     assert _tables(fresh_url) == {"recommendations", "feedback", VERSION_TABLE}
     _schema_matches_models(fresh_url)  # 0001's database got 0002's index
@@ -135,7 +169,7 @@ def test_a_database_that_optuna_refused_works_for_both_after_the_upgrade(fresh_u
             assert session.get(Recommendation, recommendation_id) is not None
     finally:
         database.dispose()
-    assert _revision(fresh_url, VERSION_TABLE) == ["0002"]
+    assert _revision(fresh_url, VERSION_TABLE) == ["0003"]
     (optuna_revision,) = _revision(fresh_url, LEGACY_VERSION_TABLE)
     assert optuna_revision.startswith("v")  # Optuna's head, e.g. v3.2.0.a
     assert len(optuna.load_study(study_name="after-upgrade", storage=fresh_url).trials) == 2
@@ -155,7 +189,7 @@ def test_another_alembic_users_revision_is_left_alone(fresh_url):
     finally:
         database.dispose()
     assert _revision(fresh_url, LEGACY_VERSION_TABLE) == ["v3.2.0.a"]
-    assert _revision(fresh_url, VERSION_TABLE) == ["0002"]
+    assert _revision(fresh_url, VERSION_TABLE) == ["0003"]
 
 
 def test_the_alembic_command_line_upgrades_a_database_migrated_before(tmp_path):
@@ -168,6 +202,6 @@ def test_the_alembic_command_line_upgrades_a_database_migrated_before(tmp_path):
         capture_output=True, text=True, timeout=120, check=False,
     )
     assert result.returncode == 0, result.stderr
-    assert _revision(url, VERSION_TABLE) == ["0002"]
+    assert _revision(url, VERSION_TABLE) == ["0003"]
     assert LEGACY_VERSION_TABLE not in _tables(url)
     _schema_matches_models(url)

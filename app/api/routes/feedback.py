@@ -11,14 +11,23 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, status
 from fastapi.responses import StreamingResponse
+from sqlalchemy.exc import IntegrityError
 
 from app.api.deps import DatabaseDep, WriteAccess
-from app.api.errors import responses, validation_error
+from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.core.logging import note_model
 from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
-from app.schemas import Decision, FeedbackCreate, FeedbackPage, FeedbackRead, NoNul, PlanSpec
+from app.schemas import (
+    Decision,
+    DecisionConflict,
+    FeedbackCreate,
+    FeedbackPage,
+    FeedbackRead,
+    NoNul,
+    PlanSpec,
+)
 from tbmsim.actions import PlanError
 
 router = APIRouter(prefix="/feedback", tags=["feedback"])
@@ -37,18 +46,26 @@ def _read(feedback: Feedback, rec: Recommendation) -> FeedbackRead:
         created_at=feedback.created_at,
         tbm_id=rec.tbm_id,
         model_id=rec.model_id,
+        corrects=feedback.corrects,
     )
 
 
-@router.post(
-    "",
-    response_model=FeedbackRead,
-    status_code=status.HTTP_201_CREATED,
-    summary="Record what the operator did with a recommendation",
-    dependencies=[WriteAccess],
-    responses=responses(401, 404),
-)
-def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead:
+def _decided(current: Feedback, rec: Recommendation, corrects: int | None) -> ConflictError:
+    if corrects is None:
+        why = "already has a decision"
+    else:
+        why = f"has a newer decision than feedback {corrects}"
+    return ConflictError(
+        DecisionConflict(
+            detail=f"recommendation {rec.id} {why}: feedback {current.id}, "
+            f"{current.decision}; to change it, send the new decision with "
+            f'"corrects": {current.id}',
+            current=_read(current, rec),
+        )
+    )
+
+
+def _store_decision(database: Database, body: FeedbackCreate) -> FeedbackRead:
     with database.writing() as session:
         rec = session.get(Recommendation, body.recommendation_id)
         if rec is None:
@@ -67,16 +84,58 @@ def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead
                     ("body", "performed", *err.field.split(".")), err.rule, "plan_rule"
                 ) from None
             performed = body.performed.model_dump(mode="json", by_alias=True)
+        if body.corrects is not None:
+            corrected = session.get(Feedback, body.corrects)
+            if corrected is None or corrected.recommendation_id != rec.id:
+                raise validation_error(
+                    ("body", "corrects"),
+                    f"feedback {body.corrects} is not a decision on recommendation {rec.id}",
+                    "corrects_rule",
+                )
+        current = crud.current_decision(session, rec.id)
+        if current is not None and current.id != body.corrects:
+            raise _decided(current, rec, body.corrects)
         row = Feedback(
             recommendation_id=rec.id,
             decision=body.decision,
             performed=performed,
             operator=body.operator,
             comment=body.comment,
+            corrects=body.corrects,
         )
         session.add(row)
         session.flush()
         return _read(row, rec)
+
+
+@router.post(
+    "",
+    response_model=FeedbackRead,
+    status_code=status.HTTP_201_CREATED,
+    summary="Record what the operator did with a recommendation",
+    dependencies=[WriteAccess],
+    responses={
+        **responses(401, 404),
+        **conflict_response(
+            DecisionConflict,
+            "The recommendation has a decision already (or a newer one than `corrects` "
+            "names); the body holds it. Send the new decision with `corrects` set to its id.",
+        ),
+    },
+)
+def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead:
+    try:
+        return _store_decision(database, body)
+    except IntegrityError:
+        # PostgreSQL: another request stored a decision on this recommendation between our
+        # read and our insert (SQLite's write lock serialises both), and the unique indexes
+        # refused the second. Answer as if it had come first.
+        with database.reading() as session:
+            rec = session.get(Recommendation, body.recommendation_id)
+            current = None if rec is None else crud.current_decision(session, rec.id)
+            if rec is None or current is None:
+                raise
+            raise _decided(current, rec, body.corrects) from None
 
 
 Since = Annotated[

@@ -5,16 +5,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict
+from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, HTTPException, status
+from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import RecommendServicesDep, RegistryDep
-from app.api.errors import responses, validation_error
+from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
 from app.db.session import Database
+from app.db.writer import StrokeTakenError
 from app.schemas import (
     Baseline,
     EvaluateRequest,
@@ -23,6 +26,7 @@ from app.schemas import (
     PlanValues,
     Recommendation,
     RecommendRequest,
+    StrokeConflict,
 )
 from app.services.advisor import ScoredPlan, score_plan
 from app.services.registry import ModelRegistry, NoActiveModelError, UnknownModelError
@@ -124,14 +128,106 @@ async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np
     return await run_in_threadpool(_read_previous, database, tbm_id, n_cutters)
 
 
+# Set on a retry's answer: the stored recommendation, sent again (nothing new was stored).
+REPLAY_HEADER = "Idempotent-Replayed"
+LEDGER_DOC = 'docs/service.md, "The stroke ledger"'
+
+
+def _stale(tbm_id: str, stroke: int, latest: int, latest_id: str) -> ConflictError:
+    return ConflictError(
+        StrokeConflict(
+            detail=f"stroke {stroke} of {tbm_id!r} is below the machine's latest stroke {latest} "
+            f"(recommendation {latest_id}); the strokes of one tbm_id never go back: a new "
+            f"drive or a reset stroke counter starts under a new tbm_id ({LEDGER_DOC})",
+            tbm_id=tbm_id,
+            stroke=stroke,
+            recommendation_id=latest_id,
+            latest_stroke=latest,
+        )
+    )
+
+
+def _replay_or_conflict(
+    stored: crud.StoredStroke, request: dict[str, Any], tbm_id: str, latest: int
+) -> Response:
+    stroke = int(stored.stroke or 0)
+    if stored.request == request and stored.answer is not None:
+        return JSONResponse(stored.answer, headers={REPLAY_HEADER: "true"})
+    if stored.request == request:
+        why = "was stored before the service kept its answers and cannot be sent again"
+    else:
+        why = (
+            "was answered for a different body; a retry sends the same body, the next stroke "
+            "the next number"
+        )
+    raise ConflictError(
+        StrokeConflict(
+            detail=f"stroke {stroke} of {tbm_id!r} is stored as recommendation "
+            f"{stored.recommendation_id}, which {why} ({LEDGER_DOC})",
+            tbm_id=tbm_id,
+            stroke=stroke,
+            recommendation_id=stored.recommendation_id,
+            latest_stroke=latest,
+        )
+    )
+
+
+def _read_ledger(
+    database: Database, tbm_id: str, stroke: int, request: dict[str, Any]
+) -> Response | None:
+    """The stored answer for a retry, a 409 for a different body or a stale stroke, or None:
+    a new stroke, to be advised."""
+    with database.single_read() as conn:
+        position = crud.ledger_position(conn, tbm_id, stroke)
+    if position.stored_id is None and (
+        position.latest_stroke is None or stroke > position.latest_stroke
+    ):
+        return None
+    latest = int(position.latest_stroke or 0)
+    with database.single_read() as conn:
+        if position.stored_id is not None:
+            stored = crud.stored_stroke(conn, tbm_id, stroke)
+            if stored is not None:
+                return _replay_or_conflict(stored, request, tbm_id, latest)
+            return None  # pragma: no cover - a stored row is never deleted
+        newest = crud.stored_stroke(conn, tbm_id, latest)
+    raise _stale(tbm_id, stroke, latest, newest.recommendation_id if newest else "?")
+
+
+async def _ledger(
+    database: Database, tbm_id: str, stroke: int, request: dict[str, Any]
+) -> Response | None:
+    # As for the previous state (below): SQLite in place, a server database from a thread.
+    if database.backend == "sqlite":
+        return _read_ledger(database, tbm_id, stroke, request)
+    return await run_in_threadpool(_read_ledger, database, tbm_id, stroke, request)
+
+
 @router.post(
     "/recommend",
     response_model=Recommendation,
     summary="The active (or named) model's plan for a cutterhead state, stored",
-    responses=responses(404, 503),
+    responses={
+        **responses(404, 503),
+        **conflict_response(
+            StrokeConflict,
+            "The (tbm_id, stroke) is stored with a different body, or the stroke is below the "
+            "machine's latest. A retry with the same body gets the stored answer (200, header "
+            f"{REPLAY_HEADER}: true).",
+        ),
+    },
 )
-async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Recommendation:
+async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Any:
     advisor = services.advisor
+    request = body.model_dump(mode="json")
+    keyed = body.tbm_id is not None and body.stroke is not None
+    # Before the model is resolved: a retry gets its stored answer even when the models served
+    # have changed since.
+    if keyed:
+        assert body.tbm_id is not None and body.stroke is not None
+        stored = await _ledger(services.database, body.tbm_id, body.stroke, request)
+        if stored is not None:
+            return stored
     checkpoint = resolve_model(services.registry, body.model, body.tbm_id)
     life = check_cutters(
         body.cutter_life,
@@ -181,16 +277,13 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
             "values": None if advice.values is None else asdict(advice.values),
         },
         "warnings": warnings,
-        "request": body.model_dump(mode="json"),
+        "request": request,
+        "penetration": body.penetration,
+        "thrust": body.thrust,
     }
-    try:
-        pending = services.writer.submit(row)
-    except Exception as err:  # noqa: BLE001 - not stored means not answered
-        raise _not_stored(err) from None
     config = checkpoint.site_config
     fields = _scored_fields(scored, model_moves, config)
     fields["warnings"] = warnings
-    # Built while the writer thread commits the row and waits for the disk, not after.
     recommendation = Recommendation(
         recommendation_id=row["id"],
         created_at=row["created_at"],
@@ -206,8 +299,18 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> R
         stroke=body.stroke,
         **fields,
     )
+    # Stored with the row, so that a retry gets exactly this answer back.
+    row["answer"] = recommendation.model_dump(mode="json", by_alias=True)
     try:
+        pending = services.writer.submit(row)
         await services.writer.committed(pending)
+    except StrokeTakenError:
+        # A concurrent request (another client's retry, another worker) stored this key first.
+        assert body.tbm_id is not None and body.stroke is not None
+        stored = await _ledger(services.database, body.tbm_id, body.stroke, request)
+        if stored is None:  # pragma: no cover - the key was there a moment ago
+            raise _not_stored(RuntimeError("the key vanished")) from None
+        return stored
     except Exception as err:  # noqa: BLE001 - not stored means not answered
         raise _not_stored(err) from None
     return recommendation
