@@ -1,6 +1,7 @@
 """The service keeps its Alembic revision in ``tbm_alembic_version``, apart from Optuna's
 ``alembic_version``; databases migrated before, with the revision in ``alembic_version`` at
-0001 or 0002, are upgraded in place with every row kept. On SQLite and PostgreSQL (a fresh
+0001 or 0002, are upgraded in place with every row kept; 0003 (the stroke ledger) keeps
+retried strokes and repeated decisions. On SQLite and PostgreSQL (a fresh
 schema per test)."""
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from sqlalchemy import (
     table,
     text,
 )
+from sqlalchemy.exc import IntegrityError
 
 from app.db.models import Base, Feedback, Recommendation, UTCDateTime
 from app.db.session import (
@@ -205,3 +207,69 @@ def test_the_alembic_command_line_upgrades_a_database_migrated_before(tmp_path):
     assert _revision(url, VERSION_TABLE) == ["0003"]
     assert LEGACY_VERSION_TABLE not in _tables(url)
     _schema_matches_models(url)
+
+
+def _legacy_recommendation(conn, stroke: int | None, minute: int) -> str:
+    rec_id = str(uuid.uuid4())
+    conn.execute(
+        _LEGACY_RECOMMENDATIONS.insert().values(
+            id=rec_id, created_at=datetime(2026, 12, 20, 8, minute, tzinfo=UTC), tbm_id="tbm-1",
+            stroke=stroke, model_id="m", algorithm="TD3", cutter_life=[1.0, 0.25],
+            blocky_broken=[], replace=[], move=[], estimated_reward=0.5, do_nothing_reward=0.25,
+            baseline={}, warnings=[], request={"cutter_life": [1.0, 0.25], "stroke": stroke},
+        )
+    )
+    return rec_id
+
+
+def _legacy_decision(conn, rec_id: str, decision: str) -> int:
+    return conn.execute(
+        _LEGACY_FEEDBACK.insert()
+        .values(recommendation_id=rec_id, decision=decision, created_at=datetime.now(UTC))
+        .returning(_LEGACY_FEEDBACK.c.id)
+    ).scalar_one()
+
+
+def test_0003_keeps_retried_strokes_and_repeated_decisions(fresh_url):
+    """Before 0003 a retry stored a second row for a key and a second decision was stored
+    beside the first. The upgrade keeps every row: one row per key stays in the ledger (the one
+    with feedback, else the first), the others leave it with their stroke still in ``request``;
+    repeated decisions become a chain of corrections, the latest current."""
+    legacy_service_database(fresh_url, "0002")
+    engine = make_engine(fresh_url)
+    try:
+        with engine.begin() as conn:
+            first = _legacy_recommendation(conn, 7, 1)
+            retried = _legacy_recommendation(conn, 7, 2)
+            third = _legacy_recommendation(conn, 7, 3)
+            other = _legacy_recommendation(conn, 8, 4)
+            unkeyed = _legacy_recommendation(conn, None, 5)
+            decisions = [_legacy_decision(conn, retried, d) for d in ("accepted", "rejected")]
+            once = _legacy_decision(conn, other, "accepted")
+    finally:
+        engine.dispose()
+
+    database = Database(fresh_url)
+    try:
+        database.migrate()
+        with database.reading() as session:
+            rows = {r.id: r for r in session.scalars(select(Recommendation))}
+            feedback = {f.id: f for f in session.scalars(select(Feedback))}
+        with pytest.raises(IntegrityError), database.writing() as session:
+            session.add(Feedback(recommendation_id=other, decision="rejected"))
+    finally:
+        database.dispose()
+
+    assert set(rows) == {first, retried, third, other, unkeyed}
+    # The retried row has the decisions: it keeps the key.
+    assert {k: r.stroke for k, r in rows.items()} == {
+        first: None, retried: 7, third: None, other: 8, unkeyed: None
+    }
+    assert rows[first].request["stroke"] == 7 and rows[third].request["stroke"] == 7
+    assert {k: (f.decision, f.corrects) for k, f in feedback.items()} == {
+        decisions[0]: ("accepted", None),
+        decisions[1]: ("rejected", decisions[0]),
+        once: ("accepted", None),
+    }
+    _schema_matches_models(fresh_url)
+    assert _revision(fresh_url, VERSION_TABLE) == ["0003"]
