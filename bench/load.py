@@ -97,7 +97,9 @@ async def run_level(
                 while time.monotonic() < deadline:
                     turn += 1
                     life = lives[turn % len(lives)]
-                    body = {"cutter_life": life, "tbm_id": f"LOAD-{index}", "stroke": turn}
+                    # A machine per client and level: strokes of one tbm_id never go back.
+                    body = {"cutter_life": life, "tbm_id": f"LOAD-{clients}-{index}",
+                            "stroke": turn}
                     answer = await exchange(
                         reader, writer, "recommend", post_bytes(port, "/recommend", body)
                     )

@@ -289,23 +289,33 @@ def main() -> int:
         rounds: dict[int, list[dict]] = {1: [], 16: []}
         bare_rounds: dict[int, list[dict]] = {1: [], 16: []}
         sent = 0
+
+        def stream(tag: str, count: int) -> list[dict]:
+            # Every (tbm_id, stroke) is new (a repeated key is a replay, not a stored row: the
+            # stroke ledger), and each machine's strokes rise in the order run_clients pops
+            # them (from the end). 64 machines, so that one machine's next stroke leaves 63
+            # requests after the one before it: none arrives stale at 16 clients.
+            return [
+                {
+                    "cutter_life": lives[i % len(lives)],
+                    "tbm_id": f"TBM-{tag}-{i % 64}",
+                    "stroke": count - i,
+                }
+                for i in range(count)
+            ]
+
         for round_index in range(args.rounds):
             for clients in rounds:
-                requests = [
-                    {
-                        "cutter_life": lives[i % len(lives)],
-                        "tbm_id": f"TBM-{i % 16}",
-                        "stroke": round_index * args.requests + i,
-                    }
-                    for i in range(args.requests)
-                ]
+                warm_up = stream(f"{round_index}-{clients}-warm", 200)
+                requests = stream(f"{round_index}-{clients}", args.requests)
                 # The service, then the bare endpoint, each warmed up first.
                 for target, process, into in (
                     (port, server, rounds),
                     (bare_port, bare_server, bare_rounds),
                 ):
                     bodies = [post_bytes(target, "/recommend", body) for body in requests]
-                    asyncio.run(run_clients(target, bodies[:200], clients))
+                    warm = [post_bytes(target, "/recommend", body) for body in warm_up]
+                    asyncio.run(run_clients(target, warm, clients))
                     cpu_before = cpu_seconds(process.pid)
                     scenario = asyncio.run(run_clients(target, bodies, clients))
                     # CPU the server spent per request: what the load on the shared cores

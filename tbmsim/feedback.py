@@ -9,7 +9,7 @@ these keys (a test holds them together), and plans in them are in the JSON shape
 
 from __future__ import annotations
 
-__all__ = ["DECISIONS", "EXPORT_COLUMNS"]
+__all__ = ["DECISIONS", "EXPORT_COLUMNS", "OPTIONAL_COLUMNS"]
 
 # What an operator can answer a recommendation with.
 DECISIONS = ("accepted", "rejected", "modified")
@@ -39,4 +39,11 @@ EXPORT_COLUMNS: tuple[str, ...] = (
     "baseline_replace",
     "baseline_move",
     "baseline_reward",
+    # The feedback id this decision corrects (null for a first decision); a decision that a
+    # later row corrects is superseded. Added with the stroke ledger (issue 15): exports saved
+    # before it lack the key, and readers take it as null.
+    "corrects",
 )
+
+# Columns an export saved by an earlier service may lack.
+OPTIONAL_COLUMNS: tuple[str, ...] = ("corrects",)

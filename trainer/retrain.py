@@ -38,7 +38,7 @@ from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 from tbmsim.actions import PlanError, apply_plan, encode, plan_from_json
 from tbmsim.checkpoint import MODEL_ID_PATTERN, Checkpoint, load_checkpoint
 from tbmsim.env import CutterChangingEnv
-from tbmsim.feedback import EXPORT_COLUMNS
+from tbmsim.feedback import EXPORT_COLUMNS, OPTIONAL_COLUMNS
 from tbmsim.geology import generate_geology
 from tbmsim.reward import bearing_failure, reward
 from trainer.agents import rebuild_sb3_model
@@ -131,6 +131,7 @@ _FEEDBACK = table(
     column("operator", String),
     column("comment", String),
     column("created_at", DateTime),
+    column("corrects", Integer),
 )
 
 
@@ -166,7 +167,7 @@ def _database_rows(url: str) -> list[dict[str, Any]]:
     r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
     query = (
         select(
-            f.id, f.created_at, f.decision, f.operator, f.comment, f.performed,
+            f.id, f.created_at, f.decision, f.operator, f.comment, f.performed, f.corrects,
             r.id.label("rec_id"), r.created_at.label("rec_created_at"), r.tbm_id, r.stroke,
             r.model_id, r.algorithm, r.cutter_life, r.blocky_broken, r.replace, r.move,
             r.estimated_reward, r.do_nothing_reward, r.q_value, r.baseline,
@@ -210,6 +211,7 @@ def _database_rows(url: str) -> list[dict[str, Any]]:
             "baseline_replace": baseline.get("replace"),
             "baseline_move": baseline.get("move"),
             "baseline_reward": baseline.get("estimated_reward"),
+            "corrects": row["corrects"],
         })
     return out
 
@@ -231,12 +233,16 @@ def _jsonl_rows(path: Path) -> Iterator[dict[str, Any]]:
                 raise TrainerError(f"--feedback: {path} line {number}: not JSON: {err}") from None
             if not isinstance(row, dict):
                 raise TrainerError(f"--feedback: {path} line {number}: not a JSON object")
-            missing = [name for name in EXPORT_COLUMNS if name not in row]
+            missing = [
+                name for name in EXPORT_COLUMNS if name not in row and name not in OPTIONAL_COLUMNS
+            ]
             if missing:
                 raise TrainerError(
                     f"--feedback: {path} line {number}: not a feedback export row (no "
                     f"{', '.join(missing)})"
                 )
+            for name in OPTIONAL_COLUMNS:
+                row.setdefault(name, None)
             yield row
 
 

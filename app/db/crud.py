@@ -229,6 +229,7 @@ def export_row(feedback: Feedback, rec: Recommendation) -> dict[str, Any]:
         "baseline_replace": rec.baseline.get("replace"),
         "baseline_move": rec.baseline.get("move"),
         "baseline_reward": rec.baseline.get("estimated_reward"),
+        "corrects": feedback.corrects,
     }
 
 

@@ -5,7 +5,8 @@
 
 Until ``--stop-file`` appears, or the time or the operation count runs out, it asks
 ``POST /recommend`` for a plan and records ``POST /feedback`` on it, round-robin over the
-servers. Every acknowledged write (200 for a recommendation, 201 for feedback) is appended to
+servers. Every acknowledged write (200 for a recommendation, 201 for feedback, or the 409 that
+names this writer's own earlier try of it) is appended to
 ``--out`` as one JSON line at once, so what the test later looks for in the database is exactly
 what a client was told was stored.
 Refused connections and timeouts (the server being killed) are counted and retried on the next
@@ -82,7 +83,11 @@ def main() -> int:
                 unexpected.append("POST /feedback: no server answered for 30 s")
                 break
             status, body = answer
-            if status != 201:
+            if status == 409 and body.get("current", {}).get("comment") == comment:
+                # One decision per recommendation: an earlier try was stored (its server was
+                # killed before it answered), and the 409 names it.
+                body = body["current"]
+            elif status != 201:
                 unexpected.append(f"POST /feedback {status}: {body}")
                 break
             ack(kind="feedback", id=body["id"], recommendation_id=rec_id, comment=comment)

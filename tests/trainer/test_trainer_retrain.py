@@ -33,8 +33,13 @@ def _make_database(path: Path, rows: list[tuple[dict, list[dict]]]) -> str:
             )
             session.add(rec)
             session.flush()
+            # Several decisions on one recommendation are a chain of corrections (issue 15).
+            corrects = None
             for feedback in feedback_rows:
-                session.add(models.Feedback(recommendation_id=rec.id, **feedback))
+                row = models.Feedback(recommendation_id=rec.id, corrects=corrects, **feedback)
+                session.add(row)
+                session.flush()
+                corrects = row.id
         session.commit()
     engine.dispose()
     return url
