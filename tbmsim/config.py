@@ -64,6 +64,14 @@ class SiteConfig(BaseModel):
     blocky_max_cutters: int = Field(
         3, ge=1, description="Most cutters one blocky event breaks (the code: 3; the paper: 4)."
     )
+    blocky_rate_scale: float = Field(
+        1.0,
+        ge=0,
+        le=100,
+        allow_inf_nan=False,
+        description="Factor on Table 1's chance of a blocky event per stroke (capped at 1); a "
+        "site's own from `python -m trainer calibrate`. 1: the paper's table.",
+    )
     # A site engineer's units: they price what a policy does; the reward stays the paper's.
     entry_minutes: float | None = Field(
         None,

@@ -16,6 +16,7 @@ __all__ = [
     "Geology",
     "GeologyLogError",
     "bounded_random_walk",
+    "blocky_chance",
     "blocky_failure_chance",
     "fpi_blocky",
     "thrust_force",
@@ -101,11 +102,23 @@ def blocky_failure_chance(fpi: np.ndarray) -> np.ndarray:
     return chance
 
 
+def blocky_chance(fpi: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Table 1's chance times a site's ``blocky_rate_scale``, at most 1 (scale 1: the table
+    itself, bit for bit)."""
+    chance = blocky_failure_chance(fpi)
+    return chance if scale == 1.0 else np.minimum(chance * scale, 1.0)
+
+
 def draw_blocky_failures(
-    rng: np.random.Generator, fpi: np.ndarray, n_cutters: int, max_cutters: int
+    rng: np.random.Generator,
+    fpi: np.ndarray,
+    n_cutters: int,
+    max_cutters: int,
+    scale: float = 1.0,
 ) -> list[np.ndarray]:
-    """Per stroke, with Table 1's chance, 1..max_cutters distinct random cutters break."""
-    hits = rng.random(len(fpi)) < blocky_failure_chance(fpi)
+    """Per stroke, with Table 1's chance (times ``scale``), 1..max_cutters distinct random
+    cutters break."""
+    hits = rng.random(len(fpi)) < blocky_chance(fpi, scale)
     none = np.empty(0, dtype=np.intp)
     broken = [none] * len(fpi)
     for stroke in np.flatnonzero(hits).tolist():
@@ -128,7 +141,9 @@ def _geology_from_ground(
     fpi = fpi_blocky(jv, ucs)
     thrust = thrust_force(jv, config.cutterhead_diameter)
     penetration = penetration_rate(thrust, fpi, config.cutterhead_diameter)
-    broken = draw_blocky_failures(rng, fpi, config.n_cutters, config.blocky_max_cutters)
+    broken = draw_blocky_failures(
+        rng, fpi, config.n_cutters, config.blocky_max_cutters, config.blocky_rate_scale
+    )
     return Geology(jv, ucs, fpi, thrust, penetration, broken)
 
 
@@ -213,7 +228,9 @@ def load_geology_log(path: str | Path, config: SiteConfig, rng: np.random.Genera
         f = np.array(fpi) if fpi else np.full(n_s, np.nan)
         nan = np.full(n_s, np.nan)
         broken = (
-            draw_blocky_failures(rng, f, config.n_cutters, config.blocky_max_cutters)
+            draw_blocky_failures(
+                rng, f, config.n_cutters, config.blocky_max_cutters, config.blocky_rate_scale
+            )
             if fpi
             else [np.empty(0, dtype=np.intp)] * n_s
         )

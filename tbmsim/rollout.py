@@ -25,7 +25,7 @@ import numpy as np
 from tbmsim.config import SiteConfig
 from tbmsim.geology import (
     WALK_STEP,
-    blocky_failure_chance,
+    blocky_chance,
     fpi_blocky,
     penetration_rate,
     thrust_force,
@@ -93,7 +93,9 @@ def sample_futures(
     rotations = config.stroke_length / (penetration / 1000.0)
     n = config.n_cutters
     broken = np.zeros((count, horizon, n), dtype=np.bool_)
-    hits = np.flatnonzero(rng.random((count, horizon)) < blocky_failure_chance(fpi))
+    hits = np.flatnonzero(
+        rng.random((count, horizon)) < blocky_chance(fpi, config.blocky_rate_scale)
+    )
     if len(hits):
         sizes = rng.integers(1, config.blocky_max_cutters + 1, size=len(hits))
         # A random permutation per event; its first ``size`` cutters are distinct random ones.

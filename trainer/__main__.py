@@ -130,6 +130,19 @@ def build_parser() -> argparse.ArgumentParser:
     retrain.add_argument("--model-id", help="new model id (default PARENT-rN)")
     retrain.add_argument("--quiet", action="store_true", help="no progress bar or log lines")
 
+    calibrate = sub.add_parser(
+        "calibrate", help="a site YAML from one TBM's stored stream of strokes"
+    )
+    calibrate.add_argument("--feedback", required=True, metavar="DB_URL",
+                           help="the service's database URL (SQLAlchemy)")
+    calibrate.add_argument("--tbm-id", required=True, help="the machine whose strokes to read")
+    calibrate.add_argument("--site", help="base site YAML (default: the default site); every "
+                           "field but cutter_life and blocky_rate_scale is kept")
+    calibrate.add_argument("--out", type=Path, required=True, metavar="SITE.yaml",
+                           help="where the calibrated site YAML goes")
+    calibrate.add_argument("--min-strokes", type=positive_int, default=100,
+                           help="fewest consecutive stroke pairs accepted (default 100)")
+
     upgrade = sub.add_parser(
         "upgrade-manifest", help="rewrite schema-1 manifests as schema 2 (weights untouched)"
     )
@@ -378,6 +391,19 @@ def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def _run_calibrate(args: argparse.Namespace, argv: list[str]) -> int:
+    from trainer.calibrate import run_calibrate, summary_lines
+
+    calibration = run_calibrate(
+        args.feedback, args.tbm_id, _load_site(args.site), args.out, args.min_strokes
+    )
+    for line in summary_lines(calibration):
+        print(line)
+    print(f"wrote {args.out}: cutter_life {calibration.site.cutter_life:,.0f} m, "
+          f"blocky_rate_scale {calibration.site.blocky_rate_scale}")
+    return 0
+
+
 def _run_upgrade_manifest(args: argparse.Namespace, argv: list[str]) -> int:
     from trainer.evaluate import upgrade_manifest
 
@@ -403,7 +429,8 @@ def main(argv: list[str] | None = None) -> int:
     from trainer.training import TrainerError
 
     handlers = {"train": _run_train, "evaluate": _run_evaluate, "optimize": _run_optimize,
-                "retrain": _run_retrain, "report": run_report, "results": _run_results,
+                "retrain": _run_retrain, "calibrate": _run_calibrate, "report": run_report,
+                "results": _run_results,
                 "upgrade-manifest": _run_upgrade_manifest}
     try:
         return handlers[args.command](args, argv)

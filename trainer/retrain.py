@@ -144,7 +144,9 @@ def _utc_iso(moment: datetime | str) -> str:
     return moment.astimezone(UTC).isoformat()
 
 
-def _open_database(url: str) -> Engine:
+def open_service_database(url: str) -> Engine:
+    """An engine on the service's database URL; a URL that is not one, or a SQLite file that
+    does not exist, is a :class:`TrainerError` (SQLite would silently create an empty one)."""
     try:
         parsed = make_url(url)
     except ArgumentError:
@@ -163,7 +165,7 @@ def _open_database(url: str) -> Engine:
 
 def _database_rows(url: str) -> list[dict[str, Any]]:
     """The export rows of the service's database, oldest feedback first."""
-    engine = _open_database(url)
+    engine = open_service_database(url)
     r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
     query = (
         select(
