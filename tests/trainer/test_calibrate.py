@@ -187,3 +187,80 @@ def test_what_was_done_follows_the_decision_in_force(tmp_path):
     assert strokes[later.stroke].decision == "accepted"
     cal = calibrate_stream(strokes, "TBM-1", SiteConfig())
     assert cal.cutter_life.value == pytest.approx(150_000, rel=1e-3)
+
+
+def _idle_checkpoint(root: Path) -> Path:
+    """A 41-cutter TD3 whose actor never acts: the service then advises the rule's plan where
+    that scores more, and the machine follows whichever is advised."""
+    import torch
+    from service_fixtures import SpacesOnly
+    from stable_baselines3 import TD3
+
+    from trainer.agents import save_checkpoint
+
+    n = SiteConfig().n_cutters
+    model = TD3("MlpPolicy", SpacesOnly(n), policy_kwargs={"net_arch": [16]}, seed=0,
+                device="cpu")
+    with torch.no_grad():
+        model.policy.actor.mu[-2].weight.zero_()
+        model.policy.actor.mu[-2].bias.fill_(-5.0)
+    save_checkpoint(model, root / "idle", model_id="idle", net_arch=[16], activation="relu",
+                    site_config=SiteConfig().model_dump(), preset={"algorithm": "TD3"},
+                    preset_name="test-tiny", seeds=[0], timesteps=0)
+    (root / "DEFAULT").write_text("idle\n", encoding="utf-8")
+    return root
+
+
+def test_a_machine_streaming_through_the_service_is_calibrated(tmp_path):
+    """Issue 15's "done when": a machine whose cutters wear faster than the default site's
+    streams 1000 strokes with its penetration and thrust through POST /recommend, follows and
+    accepts the advised plans, retries a stroke and sends a stale one and a changed one. The
+    history stays one row per stroke, and calibrate finds its cutter life."""
+    from service_fixtures import app_clients
+
+    from tbmsim.actions import plan_from_json
+    from tbmsim.env import CutterChangingEnv
+
+    life_m, first = 160_000, 100
+    env = CutterChangingEnv(SiteConfig(cutter_life=life_m))
+    url = f"sqlite:///{tmp_path / 'service.sqlite'}"
+    statuses: dict[str, list[int]] = {"retry": [], "stale": [], "changed": []}
+    with app_clients(_idle_checkpoint(tmp_path / "models"), url) as start:
+        client = start()
+        life, _ = env.reset(seed=11)
+        info: dict = {}
+        for k in range(1000):
+            body = {"cutter_life": [float(v) for v in life], "tbm_id": "FAST-1",
+                    "stroke": first + k,
+                    "blocky_broken": [int(i) for i in info.get("blocky_broken", [])]}
+            if info:
+                body |= {"penetration": float(info["penetration"]),
+                         "thrust": float(info["thrust"])}
+            reply = client.post("/recommend", json=body)
+            assert reply.status_code == 200, reply.text
+            answer = reply.json()
+            if k == 500:  # a retry after a timeout: the same answer, nothing new stored
+                again = client.post("/recommend", json=body)
+                statuses["retry"].append(again.status_code)
+                assert again.json()["recommendation_id"] == answer["recommendation_id"]
+                changed = client.post("/recommend", json={**body, "blocky_broken": [0, 1]})
+                statuses["changed"].append(changed.status_code)
+                stale = client.post("/recommend", json={**body, "stroke": first - 1})
+                statuses["stale"].append(stale.status_code)
+            advised = answer["baseline"] if answer["recommended_source"] == "baseline" else answer
+            plan = plan_from_json({"replace": advised["replace"], "move": advised["move"]})
+            decision = client.post("/feedback", json={
+                "recommendation_id": answer["recommendation_id"], "decision": "accepted"})
+            assert decision.status_code == 201, decision.text
+            life, _, _, _, info = env.step_plan(plan)
+        history = client.get("/history/latest", params={"tbm_id": "FAST-1"})
+        assert history.status_code == 200
+    assert statuses == {"retry": [200], "stale": [409], "changed": [409]}
+    with sqlite3.connect(tmp_path / "service.sqlite") as conn:
+        strokes = [s for (s,) in conn.execute(
+            "SELECT stroke FROM recommendations WHERE tbm_id = 'FAST-1' ORDER BY stroke")]
+    assert strokes == list(range(first, first + 1000))
+
+    out = tmp_path / "fast-1.yaml"
+    assert main(["calibrate", "--feedback", url, "--tbm-id", "FAST-1", "--out", str(out)]) == 0
+    assert load_config(out).cutter_life == pytest.approx(life_m, rel=0.05)
