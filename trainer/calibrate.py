@@ -484,7 +484,8 @@ def summary_lines(cal: Calibration) -> list[str]:
         f"cutter_life: {life.value:,.0f} m (95% interval {life.low:,.0f} to {life.high:,.0f})",
         f"outermost cutter's wear per stroke: {wear.value:.5f} of a life (95% {wear.low:.5f} to "
         f"{wear.high:.5f})",
-        f"blocky events: {cal.blocky_events}, {rate.value:.4f} per stroke (95% {rate.low:.4f} to {rate.high:.4f}), "
+        f"blocky events: {cal.blocky_events}, {rate.value:.4f} per stroke (95% {rate.low:.4f} "
+        f"to {rate.high:.4f}), "
         f"{cal.cutters_per_event:.2f} cutters each; Table 1 on this ground: "
         f"{cal.table_events_per_stroke:.4f}; blocky_rate_scale {scale.value:.3f} (95% "
         f"{scale.low:.3f} to {scale.high:.3f})",

@@ -130,3 +130,27 @@ def test_malformed_logs_name_line_and_column(tmp_path, text, message):
     cfg = SiteConfig(strokes_per_episode=2)
     with pytest.raises(GeologyLogError, match=message):
         load_geology_log(write(tmp_path, text), cfg, np.random.default_rng(0))
+
+
+def test_blocky_rate_scale_multiplies_table_one_and_keeps_it_at_one():
+    """A calibrated site's ``blocky_rate_scale`` (trainer calibrate): 1 draws exactly the
+    table's events, 3 three times as many (chances capped at 1), 0 none."""
+    from tbmsim.geology import blocky_chance
+
+    fpi = np.array([400.0, 250.0, 150.0, 75.0, 20.0])
+    np.testing.assert_array_equal(blocky_chance(fpi, 1.0), blocky_failure_chance(fpi))
+    np.testing.assert_allclose(blocky_chance(fpi, 20.0), [0.0, 0.2, 0.4, 1.0, 0.2])
+    base = SiteConfig()
+    same = generate_geology(base.with_overrides(blocky_rate_scale=1.0), np.random.default_rng(3))
+    plain = generate_geology(base, np.random.default_rng(3))
+    assert [b.tolist() for b in same.blocky_broken] == [b.tolist() for b in plain.blocky_broken]
+    events = {
+        scale: sum(
+            generate_geology(base.with_overrides(blocky_rate_scale=scale),
+                             np.random.default_rng(seed)).blocky_events
+            for seed in range(20)
+        )
+        for scale in (0.0, 1.0, 3.0)
+    }
+    assert events[0.0] == 0
+    assert 2.5 < events[3.0] / events[1.0] < 3.5
