@@ -11,12 +11,15 @@ accepted or modified recommendation is one transition:
   ``modified``);
 - reward: ``tbmsim.reward`` of that plan (``tbmsim.actions.apply_plan``), the bearing check on
   the ``blocky_broken`` cutters the request reported;
-- next state: one simulated stroke of wear on the state after the plan, from a geology seeded by
-  ``--seed`` and the feedback row's id (the service does not hold the next measurement);
+- next state: the machine's next stroke as the service stored it (the lives reported at
+  ``stroke + 1`` of the same ``tbm_id``: every stored stroke from a database, the exported rows'
+  own from a file), where there is one that can follow the plan; else one simulated stroke of
+  wear on the state after the plan, from a geology seeded by ``--seed`` and the row's id;
 - done: False (a drive does not end at a cutter change).
 
-Rejected rows say nothing about what was done and are not used. Only off-policy agents (TD3,
-DDPG, SAC) have a replay buffer; PPO and A2C are refused.
+Only the decision in force on a recommendation counts: a row that a later correction supersedes
+(its ``corrects``) is skipped. Rejected rows say nothing about what was done and are not used.
+Only off-policy agents (TD3, DDPG, SAC) have a replay buffer; PPO and A2C are refused.
 """
 
 from __future__ import annotations
@@ -101,6 +104,8 @@ class FeedbackTransition:
     action: np.ndarray
     reward: float
     next_observation: np.ndarray
+    measured_next: bool = False
+    """The next state is the machine's next stored stroke (else one simulated stroke)."""
 
 
 # The service's two tables, as far as the export reads them: a Core description of the
@@ -248,6 +253,33 @@ def _jsonl_rows(path: Path) -> Iterator[dict[str, Any]]:
             yield row
 
 
+def _database_lives(url: str, tbm_ids: set[str]) -> dict[StrokeKey, list[float]]:
+    """The lives every stored stroke of these machines reported (feedback or not)."""
+    if not tbm_ids:
+        return {}
+    engine = open_service_database(url)
+    r = _RECOMMENDATIONS.c
+    query = select(r.tbm_id, r.stroke, r.cutter_life).where(
+        r.tbm_id.in_(sorted(tbm_ids)), r.stroke.is_not(None)
+    )
+    try:
+        with engine.connect() as conn:
+            return {(t, int(k)): life for t, k, life in conn.execute(query)}
+    except SQLAlchemyError as err:
+        first = str(err).splitlines()[0]
+        raise TrainerError(f"--feedback: cannot read the strokes: {first}") from None
+    finally:
+        engine.dispose()
+
+
+def stroke_lives(source: str, rows: list[dict[str, Any]]) -> dict[StrokeKey, list[float]]:
+    """What each stored (tbm_id, stroke) reported: from the database every stroke of the
+    machines in ``rows``; from an export file the rows' own."""
+    if "://" in source:
+        return _database_lives(source, {row["tbm_id"] for row in rows if row["tbm_id"]})
+    return reported_lives(rows)
+
+
 def feedback_rows(source: str) -> list[dict[str, Any]]:
     """The export rows of ``source``: a JSONL file of ``GET /feedback/export``, or a database
     URL of the service (anything with ``://``)."""
@@ -273,20 +305,63 @@ def _performed_plan(row: dict[str, Any]):
     )
 
 
+StrokeKey = tuple[str, int]
+
+
+def reported_lives(rows: list[dict[str, Any]]) -> dict[StrokeKey, list[float]]:
+    """The lives each (tbm_id, stroke) of the rows reported: where the export is all there is,
+    the next stroke's state is known where that stroke has feedback too."""
+    return {
+        (row["tbm_id"], int(row["stroke"])): row["cutter_life"]
+        for row in rows
+        if row.get("tbm_id") is not None and row.get("stroke") is not None
+    }
+
+
+def _measured_next(
+    row: dict[str, Any], after_plan: np.ndarray, lives: dict[StrokeKey, list[float]]
+) -> np.ndarray | None:
+    """The machine's next stored stroke's lives, where it has one that can follow this stroke
+    (as many cutters, none with more life than the plan left it)."""
+    if row.get("tbm_id") is None or row.get("stroke") is None:
+        return None
+    following = lives.get((row["tbm_id"], int(row["stroke"]) + 1))
+    if following is None:
+        return None
+    try:
+        measured = np.asarray(following, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if measured.shape != after_plan.shape or np.any(measured > after_plan + 1e-6):
+        return None
+    return measured
+
+
 def transitions_from_rows(
     checkpoint: Checkpoint,
     rows: list[dict[str, Any]],
     seed: int = 0,
     only_model: bool = False,
+    lives: dict[StrokeKey, list[float]] | None = None,
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
-    """The usable transitions of export rows and, per reason, how many rows were skipped."""
+    """The usable transitions of export rows and, per reason, how many rows were skipped.
+
+    Only the decision in force on a recommendation is used: a row that a later row corrects
+    (``corrects``) is skipped. The next state is the machine's next stroke as stored
+    (``lives``: (tbm_id, stroke) -> reported lives, default :func:`reported_lives` of the
+    rows) where there is one that can follow, else one simulated stroke."""
     site = checkpoint.site_config
     n = checkpoint.n_cutters
     skipped: Counter[str] = Counter()
     transitions: list[FeedbackTransition] = []
     wear_per_rotation = site.rolling_distances / site.cutter_life
+    lives = reported_lives(rows) if lives is None else lives
+    superseded = {row.get("corrects") for row in rows} - {None}
     for row in rows:
         if only_model and row["model_id"] != checkpoint.model_id:
+            continue
+        if row["feedback_id"] in superseded:
+            skipped["superseded by a correction"] += 1
             continue
         decision = row["decision"]
         if decision == "rejected":
@@ -320,9 +395,12 @@ def transitions_from_rows(
         else:
             failed = bearing_failure(outcome.state, geology.blocky_broken[stroke])
         r = reward(outcome.state, outcome.replaced, outcome.moved, failed, site)
-        rotations = site.stroke_length / (geology.penetration[stroke] / 1000.0)
-        next_life = np.maximum(outcome.state - rotations * wear_per_rotation, 0.0)
-        next_life[geology.blocky_broken[stroke]] = 0.0
+        next_life = _measured_next(row, outcome.state, lives)
+        measured = next_life is not None
+        if next_life is None:
+            rotations = site.stroke_length / (geology.penetration[stroke] / 1000.0)
+            next_life = np.maximum(outcome.state - rotations * wear_per_rotation, 0.0)
+            next_life[geology.blocky_broken[stroke]] = 0.0
         transitions.append(
             FeedbackTransition(
                 feedback_id=int(row["feedback_id"]),
@@ -332,6 +410,7 @@ def transitions_from_rows(
                 action=action,
                 reward=float(r),
                 next_observation=checkpoint.observe(next_life, outcome.state),
+                measured_next=measured,
             )
         )
     return transitions, skipped
@@ -340,9 +419,12 @@ def transitions_from_rows(
 def load_feedback_transitions(
     checkpoint: Checkpoint, source: str, seed: int = 0, only_model: bool = False
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
-    """The usable transitions of ``source`` (:func:`feedback_rows`) and, per reason, how many
-    rows were skipped."""
-    return transitions_from_rows(checkpoint, feedback_rows(source), seed, only_model)
+    """The usable transitions of ``source`` (:func:`feedback_rows`, the next states from
+    :func:`stroke_lives`) and, per reason, how many rows were skipped."""
+    rows = feedback_rows(source)
+    return transitions_from_rows(
+        checkpoint, rows, seed, only_model, lives=stroke_lives(source, rows)
+    )
 
 
 def _next_model_id(parent: Checkpoint, out_dir: Path) -> str:
@@ -399,7 +481,8 @@ def retrain(request: RetrainRequest) -> Checkpoint:
                 "source": _source_label(request.feedback),
                 "used": [
                     {"feedback_id": t.feedback_id, "recommendation_id": t.recommendation_id,
-                     "decision": t.decision, "reward": t.reward}
+                     "decision": t.decision, "reward": t.reward,
+                     "next_state": "measured" if t.measured_next else "simulated"}
                     for t in transitions
                 ],
                 "skipped": dict(skipped),

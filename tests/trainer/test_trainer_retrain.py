@@ -53,13 +53,18 @@ ACCEPTED = (
 MODIFIED = (
     {"stroke": 4, "cutter_life": [0.5, 0.4, 0.3, 0.2, 0.0], "blocky_broken": [],
      "replace": [4], "move": []},
-    [
-        {"decision": "modified", "performed": {"replace": [4, 3], "move": []}},
+    [{"decision": "modified", "performed": {"replace": [4, 3], "move": []}}],
+)
+# One decision per recommendation (issue 15): the rows that are skipped, each on its own stroke.
+SKIPPED = [
+    ({**MODIFIED[0], "stroke": 10 + k}, [decision])
+    for k, decision in enumerate([
         {"decision": "rejected", "performed": None},
         {"decision": "modified", "performed": {"replace": [9], "move": []}},
         {"decision": "modified", "performed": None},
-    ],
-)
+    ])
+]
+ROWS = [ACCEPTED, MODIFIED, *SKIPPED]
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +79,7 @@ def parent(tmp_path_factory, small_site_file) -> Path:
 
 
 def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     checkpoint = load_checkpoint(parent)
     transitions, skipped = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
     assert [t.decision for t in transitions] == ["accepted", "modified"]
@@ -93,10 +98,15 @@ def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
     np.testing.assert_array_equal(accepted.action, encode(plan, 5))
     np.testing.assert_array_equal(modified.action, encode(Plan.build([3, 4]), 5))
     np.testing.assert_allclose(accepted.observation, life.astype(np.float32))
-    # One stroke of wear after the plan: never more life than after the plan, and seeded.
-    assert np.all(accepted.next_observation <= outcome.state.astype(np.float32) + 1e-7)
+    # Stroke 3's next stroke (4) is stored: its reported lives are the next state. Stroke 4
+    # has none stored after it: one simulated stroke of wear, never more life than after the
+    # plan, and seeded.
+    assert accepted.measured_next and not modified.measured_next
+    np.testing.assert_allclose(accepted.next_observation, np.float32(MODIFIED[0]["cutter_life"]))
+    after_modified = apply_plan(np.array(MODIFIED[0]["cutter_life"]), Plan.build([3, 4])).state
+    assert np.all(modified.next_observation <= after_modified.astype(np.float32) + 1e-7)
     again, _ = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
-    np.testing.assert_array_equal(again[0].next_observation, accepted.next_observation)
+    np.testing.assert_array_equal(again[1].next_observation, modified.next_observation)
     own, _ = retrain_module.load_feedback_transitions(checkpoint, url, only_model=True)
     assert len(own) == 2  # the rows were recommended by "parent"
     checkpoint.manifest.model_id = "someone-else"
@@ -104,10 +114,32 @@ def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
     assert others == []
 
 
+def test_only_the_decision_in_force_is_used(parent, tmp_path):
+    """A decision that a correction supersedes (issue 15) is not learned from: here the
+    operator first said 'accepted', then corrected it to 'rejected', and the other way round."""
+    corrected = [
+        (ACCEPTED[0], [{"decision": "accepted", "performed": None},
+                       {"decision": "rejected", "performed": None}]),
+        (MODIFIED[0], [{"decision": "rejected", "performed": None},
+                       {"decision": "modified", "performed": {"replace": [4, 3], "move": []}}]),
+    ]
+    url = _make_database(tmp_path / "feedback.sqlite", corrected)
+    rows = retrain_module.feedback_rows(url)
+    assert [(r["decision"], r["corrects"]) for r in rows] == [
+        ("accepted", None), ("rejected", rows[0]["feedback_id"]),
+        ("rejected", None), ("modified", rows[2]["feedback_id"]),
+    ]
+    transitions, skipped = retrain_module.load_feedback_transitions(load_checkpoint(parent), url)
+    assert [(t.feedback_id, t.decision) for t in transitions] == [
+        (rows[3]["feedback_id"], "modified")
+    ]
+    assert dict(skipped) == {"superseded by a correction": 2, "rejected": 1}
+
+
 def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
     parent, tmp_path, monkeypatch
 ):
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     seen = {}
     real_train_agent = retrain_module.train_agent
 
@@ -133,6 +165,7 @@ def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
     assert child.manifest.command[3] == "retrain"
     used = json.loads((out / "parent-r1" / "feedback.json").read_text())
     assert [row["decision"] for row in used["used"]] == ["accepted", "modified"]
+    assert [row["next_state"] for row in used["used"]] == ["measured", "simulated"]
 
 
 @pytest.mark.parametrize(
@@ -187,7 +220,7 @@ def test_the_database_reader_gives_the_services_export_rows(tmp_path):
 
     from app.db import crud
 
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     engine = create_engine(url)
     with Session(engine) as session:
         exported = [
