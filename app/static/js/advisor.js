@@ -14,6 +14,7 @@ const state = {
   life: [],
   blocky: [],
   rec: null, // the recommendation the feedback will refer to
+  decisionId: null, // the decision in force on it: a new one is sent as its correction
   modelTargets: [],
   ruleTargets: [],
   targets: [],
@@ -242,6 +243,8 @@ async function whatIf() {
 
 function showRecommendation(rec, model, life, blocky) {
   state.rec = rec;
+  // A recommendation has one decision; a later one names the one it corrects (POST /feedback).
+  state.decisionId = rec.feedback && rec.feedback.length ? rec.feedback[rec.feedback.length - 1].id : null;
   state.model = model;
   state.geometry = layout(model.n_cutters, model.diameter, model.track_spacing);
   state.life = life;
@@ -383,7 +386,7 @@ async function loadLatest() {
       rec.blocky_broken,
     );
     const given = rec.feedback.length
-      ? ` Feedback already given: ${rec.feedback.map((f) => f.decision).join(", ")}.`
+      ? ` Feedback already given: ${rec.feedback.map((f) => f.decision).join(", ")}; a new decision corrects the last.`
       : "";
     showNotice(`Showing TBM ${tbm}'s latest recommendation (${rec.recommendation_id.slice(0, 8)}).${given}`);
   } catch (err) {
@@ -410,6 +413,7 @@ async function sendFeedback(decision) {
   if (!state.rec) return;
   const body = { recommendation_id: state.rec.recommendation_id, decision };
   if (decision === "modified") body.performed = planOf(state.targets);
+  if (state.decisionId !== null) body.corrects = state.decisionId;
   const operator = $("operator").value.trim();
   const comment = $("feedback-comment").value.trim();
   if (operator) body.operator = operator;
@@ -441,8 +445,10 @@ async function sendFeedback(decision) {
     }
     const words = { accepted: "accepted", rejected: "rejected", modified: "your plan submitted" };
     const status = $("feedback-status");
+    state.decisionId = saved.id;
+    const correcting = saved.corrects ? `, correcting #${saved.corrects}` : "";
     status.textContent =
-      `Feedback recorded (#${saved.id}): ${words[saved.decision]} for recommendation ` +
+      `Feedback recorded (#${saved.id}${correcting}): ${words[saved.decision]} for recommendation ` +
       `${saved.recommendation_id.slice(0, 8)}${saved.tbm_id ? ` on TBM ${saved.tbm_id}` : ""}.`;
     status.hidden = false;
     $("feedback-comment").value = "";
