@@ -67,7 +67,7 @@ class Level:
 
 
 async def run_level(
-    port: int, clients: int, seconds: float, lives: list[list[float]], level: Level
+    port: int, clients: int, seconds: float, lives: list[list[float]], level: Level, name: str
 ) -> float:
     deadline = time.monotonic() + seconds
 
@@ -97,8 +97,9 @@ async def run_level(
                 while time.monotonic() < deadline:
                     turn += 1
                     life = lives[turn % len(lives)]
-                    # A machine per client and level: strokes of one tbm_id never go back.
-                    body = {"cutter_life": life, "tbm_id": f"LOAD-{clients}-{index}",
+                    # A machine per client and run (warm-up or level): the strokes of one
+                    # tbm_id never go back, and a stroke sent again is a replay, not a row.
+                    body = {"cutter_life": life, "tbm_id": f"LOAD-{name}-{index}",
                             "stroke": turn}
                     answer = await exchange(
                         reader, writer, "recommend", post_bytes(port, "/recommend", body)
@@ -190,10 +191,12 @@ def main() -> int:
         rss_ready = vm_rss_kib(server.pid)
         for clients in levels:
             warm = Level()
-            asyncio.run(run_level(port, clients, args.warmup_seconds, lives, warm))
+            asyncio.run(
+                run_level(port, clients, args.warmup_seconds, lives, warm, f"warm{clients}")
+            )
             level = Level()
             rss_start = vm_rss_kib(server.pid)
-            wall = asyncio.run(run_level(port, clients, args.seconds, lives, level))
+            wall = asyncio.run(run_level(port, clients, args.seconds, lives, level, f"{clients}"))
             rss_end = vm_rss_kib(server.pid)
             for seen in (warm, level):
                 for endpoint in ("recommend", "feedback"):

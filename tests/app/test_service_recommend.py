@@ -96,7 +96,11 @@ def test_baseline_is_the_best_rule_and_every_recommendation_is_stored(client):
             "blocky_broken": [],
             "tbm_id": "TBM-1",
             "stroke": 12,
+            "penetration": None,
+            "thrust": None,
         }
+        # The answer as sent, kept for a retry of (TBM-1, 12).
+        assert row.answer == body
         assert row.created_at.tzinfo is not None
 
 

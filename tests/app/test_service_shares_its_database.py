@@ -86,8 +86,8 @@ def test_the_service_and_optuna_share_one_database_whichever_starts_first(
     finally:
         engine.dispose()
     assert SERVICE_TABLES <= tables and {"studies", "trials", "version_info"} <= tables
-    assert ours == ["0002"]
-    assert len(optunas) == 1 and optunas[0] != "0002"
+    assert ours == ["0003"]
+    assert len(optunas) == 1 and optunas[0] != "0003"
     assert len(optuna.load_study(study_name="site-study", storage=fresh_url).trials) == 3
 
     # trainer retrain reads the operator's feedback from the same database.

@@ -80,8 +80,8 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
     url = f"sqlite:///{tmp_path / 'keyed.sqlite'}"
     client = make_app(api_key=API_KEY, models_dir=models, database_url=url)
     rec_id = client.post("/recommend", json={"cutter_life": STATE}).json()["recommendation_id"]
-    client.post("/feedback", json={"recommendation_id": rec_id, "decision": "rejected"},
-                headers={"X-API-Key": API_KEY})
+    first = client.post("/feedback", json={"recommendation_id": rec_id, "decision": "rejected"},
+                        headers={"X-API-Key": API_KEY}).json()
     # A new model appears on disk; a refused reload must not load it.
     shutil.copytree(models / SMALL_ID, models / "late")
     manifest = json.loads((models / "late" / "manifest.json").read_text())
@@ -116,8 +116,9 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
 
     compared.clear()
     ok = {"X-API-Key": API_KEY}
-    reply = client.post("/feedback", json={"recommendation_id": rec_id, "decision": "accepted"},
-                        headers=ok)
+    # One decision per recommendation (issue 15): this one corrects the first.
+    reply = client.post("/feedback", json={"recommendation_id": rec_id, "decision": "accepted",
+                                           "corrects": first["id"]}, headers=ok)
     assert reply.status_code == 201
     assert client.post("/models/reload", headers=ok).status_code == 200
     assert "late" in {m["id"] for m in client.get("/models").json()["models"]}

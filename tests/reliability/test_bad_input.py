@@ -163,11 +163,14 @@ def seeded(make_app, backend_url):
     rec = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N, c3=0.0), "tbm_id": "T"})
     small = client.post("/recommend", json={"cutter_life": _life(SMALL_N), "model": SMALL_ID})
     rec_id, small_id = rec.json()["recommendation_id"], small.json()["recommendation_id"]
-    for body in (
-        {"recommendation_id": rec_id, "decision": "accepted", "operator": "A", "comment": "ok"},
-        {"recommendation_id": rec_id, "decision": "modified", "performed": {"replace": [3]}},
-    ):
-        assert client.post("/feedback", json=body, headers=KEY).status_code == 201
+    accepted = {"recommendation_id": rec_id, "decision": "accepted", "operator": "A",
+                "comment": "ok"}
+    first = client.post("/feedback", json=accepted, headers=KEY)
+    assert first.status_code == 201
+    # One decision per recommendation (issue 15): the second one corrects the first.
+    second = {"recommendation_id": rec_id, "decision": "modified", "performed": {"replace": [3]},
+              "corrects": first.json()["id"]}
+    assert client.post("/feedback", json=second, headers=KEY).status_code == 201
     return client, backend_url, rec_id, small_id
 
 
@@ -217,13 +220,16 @@ def test_odd_but_valid_text_is_stored_exactly(seeded):
     client, url, rec_id, _ = seeded
     before = snapshot(url)
     sent = []
+    # One decision per recommendation (issue 15): each one corrects the one before.
+    current = client.get("/feedback", params={"recommendation_id": rec_id}).json()["items"][-1]
     for i, text in enumerate(ODD_TEXT):
         operator = text[:200]
         body = {"recommendation_id": rec_id, "decision": "rejected", "operator": operator,
-                "comment": text}
+                "comment": text, "corrects": current["id"]}
         reply = client.post("/feedback", json=body, headers=KEY)
         assert reply.status_code == 201, reply.text
         assert reply.json()["comment"] == text
+        current = reply.json()
         sent.append((reply.json()["id"], operator, text))
         tbm = f"T-{i}-{text[:100]}"
         reply = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N), "tbm_id": tbm})

@@ -212,6 +212,22 @@ def test_latest_state_of_a_tbm_and_errors_in_words(page, live):
         sent["recommendation_id"],
     ) == [("rejected", "head blocked")]
 
+    # The operator changes their mind: the page sends it as a correction (one decision per
+    # recommendation, issue 15), and both stay in the history.
+    page.fill("#feedback-comment", "head free after all")
+    page.click("#accept-btn")
+    page.wait_for_function(
+        "document.querySelector('#feedback-status').textContent.includes('correcting')"
+    )
+    assert "accepted" in page.inner_text("#feedback-status")
+    assert page.is_hidden("#error")
+    first, second = _rows(
+        database,
+        "SELECT id, decision, corrects FROM feedback WHERE recommendation_id = ? ORDER BY id",
+        sent["recommendation_id"],
+    )
+    assert first[1:] == ("rejected", None) and second[1:] == ("accepted", first[0])
+
 
 def test_tablet_touch_changes_the_plan_and_the_page_fits(chromium, live):
     base, _ = live
