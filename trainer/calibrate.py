@@ -27,8 +27,8 @@ is the site's ``blocky_rate_scale``.
 The stream is read straight from the service's database by a small SQL reader (not the
 service's ORM), like ``trainer retrain``'s. What was done at a stroke is the decision in force
 on its recommendation (the newest feedback, a correction superseding what it corrects):
-``modified`` its ``performed`` plan, ``rejected`` nothing, ``accepted`` or no feedback the plan
-the service advised (the rule's where ``recommended_source`` is ``baseline``, else the model's).
+``modified`` its ``performed`` plan, ``rejected`` nothing, ``accepted`` or no feedback the
+recommended (model's) plan, as the service itself assumes for a machine's previous state.
 A stream that is too short, has gaps, or contradicts itself (a cutter gaining life without a
 replacement or a move; a cutter reported broken that still has life; no wear at all) is refused
 with one line naming the stroke.
@@ -94,7 +94,6 @@ _RECOMMENDATIONS = table(
     column("blocky_broken", JSON),
     column("replace", JSON),
     column("move", JSON),
-    column("baseline", JSON),
     column("penetration", Float),
     column("thrust", Float),
 )
@@ -161,13 +160,10 @@ class Calibration:
     notes: list[str] = field(default_factory=list)
 
 
-def _advised_plan(row: Any) -> Plan:
-    baseline = row.baseline if isinstance(row.baseline, dict) else {}
-    if baseline.get("recommended_source") == "baseline":
-        return plan_from_json(
-            {"replace": baseline.get("replace") or [], "move": baseline.get("move") or []},
-            "baseline",
-        )
+def _recommended_plan(row: Any) -> Plan:
+    # The model's plan (``replace``/``move``): what 'accepted' means to the service's previous
+    # state, to ``retrain`` and to the operator page ("Accept model's plan"). An operator who
+    # carries out the rule's plan instead sends it as 'modified' with ``performed``.
     return plan_from_json({"replace": row.replace or [], "move": row.move or []}, "recommendation")
 
 
@@ -176,8 +172,8 @@ def read_stream(url: str, tbm_id: str) -> list[StreamStroke]:
     engine = open_service_database(url)
     r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
     strokes = (
-        select(r.id, r.stroke, r.cutter_life, r.blocky_broken, r.replace, r.move, r.baseline,
-               r.penetration, r.thrust)
+        select(r.id, r.stroke, r.cutter_life, r.blocky_broken, r.replace, r.move, r.penetration,
+               r.thrust)
         .where(r.tbm_id == tbm_id, r.stroke.is_not(None))
         .order_by(r.stroke)
     )
@@ -202,7 +198,7 @@ def read_stream(url: str, tbm_id: str) -> list[StreamStroke]:
         decision = current.get(row.id)
         try:
             if decision is None or decision.decision == "accepted":
-                plan = _advised_plan(row)
+                plan = _recommended_plan(row)
             elif decision.decision == "rejected":
                 plan = Plan()
             else:
@@ -292,7 +288,7 @@ def _pairs(strokes: list[StreamStroke], tbm_id: str) -> list[_Pair]:
             raise CalibrationError(
                 f"the stream of {tbm_id!r} contradicts itself: from stroke {before.stroke} to "
                 f"{after.stroke} cutter {worst} went from {after_plan[worst]:.4f} (after the plan "
-                f"carried out, decision {before.decision or 'none: the advised plan'}) to "
+                f"carried out, decision {before.decision or 'none: the recommended plan'}) to "
                 f"{after.life[worst]:.4f} without a replacement or a move; the stored plan or "
                 "decision is not what was done"
             )

@@ -229,6 +229,7 @@ def test_a_machine_streaming_through_the_service_is_calibrated(tmp_path):
         client = start()
         life, _ = env.reset(seed=11)
         info: dict = {}
+        modified = 0
         for k in range(1000):
             body = {"cutter_life": [float(v) for v in life], "tbm_id": "FAST-1",
                     "stroke": first + k,
@@ -247,15 +248,22 @@ def test_a_machine_streaming_through_the_service_is_calibrated(tmp_path):
                 statuses["changed"].append(changed.status_code)
                 stale = client.post("/recommend", json={**body, "stroke": first - 1})
                 statuses["stale"].append(stale.status_code)
+            # The machine carries out the advised plan: the model's is 'accepted', the rule's
+            # (where the service advises it and it differs) is 'modified' with that plan.
             advised = answer["baseline"] if answer["recommended_source"] == "baseline" else answer
-            plan = plan_from_json({"replace": advised["replace"], "move": advised["move"]})
-            decision = client.post("/feedback", json={
-                "recommendation_id": answer["recommendation_id"], "decision": "accepted"})
+            performed = {"replace": advised["replace"], "move": advised["move"]}
+            plan = plan_from_json(performed)
+            feedback = {"recommendation_id": answer["recommendation_id"], "decision": "accepted"}
+            if performed != {"replace": answer["replace"], "move": answer["move"]}:
+                feedback |= {"decision": "modified", "performed": performed}
+                modified += 1
+            decision = client.post("/feedback", json=feedback)
             assert decision.status_code == 201, decision.text
             life, _, _, _, info = env.step_plan(plan)
         history = client.get("/history/latest", params={"tbm_id": "FAST-1"})
         assert history.status_code == 200
     assert statuses == {"retry": [200], "stale": [409], "changed": [409]}
+    assert modified > 0  # the idle model is overruled by the rule at the entries
     with sqlite3.connect(tmp_path / "service.sqlite") as conn:
         strokes = [s for (s,) in conn.execute(
             "SELECT stroke FROM recommendations WHERE tbm_id = 'FAST-1' ORDER BY stroke")]
