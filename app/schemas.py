@@ -308,6 +308,7 @@ class FeedbackBrief(BaseModel):
     operator: str | None
     comment: str | None
     created_at: datetime
+    corrects: int | None = Field(None, description="The earlier decision this one supersedes.")
 
 
 class RecommendationRecord(BaseModel):

@@ -258,6 +258,7 @@ def record_of(row: Recommendation) -> RecommendationRecord:
                 operator=f.operator,
                 comment=f.comment,
                 created_at=f.created_at,
+                corrects=f.corrects,
             )
             for f in row.feedback
         ],

@@ -191,6 +191,23 @@ def test_history_page_shows_recommendations_feedback_and_the_life_chart(page_cli
     assert len(re.findall(r"<rect ", other)) == DEFAULT_N
 
 
+def test_history_page_shows_a_correction_and_what_it_superseded(page_client):
+    rec = _recommend(page_client, "TBM-C", 1, c7=0.0)["recommendation_id"]
+    first = page_client.post("/feedback", json={"recommendation_id": rec, "decision": "rejected"})
+    fix = page_client.post("/feedback", json={"recommendation_id": rec, "decision": "accepted",
+                                              "corrects": first.json()["id"]})
+    assert fix.status_code == 201, fix.text
+    html = page_client.get("/ui/history", params={"tbm_id": "TBM-C"}).text
+    assert html.count("(superseded)") == 1
+    assert f"corrects #{first.json()['id']}" in html
+    assert html.index('<span class="tag rejected">') < html.index("(superseded)")
+    assert html.index("(superseded)") < html.index('<span class="tag accepted">')
+    latest = page_client.get("/history/latest", params={"tbm_id": "TBM-C"}).json()
+    assert [(f["decision"], f["corrects"]) for f in latest["feedback"]] == [
+        ("rejected", None), ("accepted", first.json()["id"])
+    ]
+
+
 def test_history_page_escapes_what_operators_typed(page_client):
     rec = _recommend(page_client, "<b>TBM</b>", 1)
     page_client.post(
