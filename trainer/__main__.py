@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     retrain.add_argument("--feedback", required=True, metavar="EXPORT_OR_DB_URL",
                          help="a JSONL file of the service's GET /feedback/export, or the "
                          "service's database URL (SQLAlchemy)")
+    retrain.add_argument("--site", help="site YAML to continue on (e.g. trainer calibrate's; "
+                         "default: the model's own); the cutter count must be the model's")
     retrain.add_argument("--timesteps", type=positive_int, default=10_000,
                          help="simulation steps after the feedback is loaded (default 10000)")
     retrain.add_argument("--eval-every", type=positive_int, help="validate every N env steps")
@@ -378,6 +380,7 @@ def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
         eval_episodes=args.eval_episodes,
         seed=args.seed,
         only_model=args.only_model,
+        site=_load_site(args.site) if args.site else None,
         out_dir=args.out,
         model_id=args.model_id,
         quiet=args.quiet,

@@ -40,6 +40,7 @@ from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
 from tbmsim.actions import PlanError, apply_plan, encode, plan_from_json
 from tbmsim.checkpoint import MODEL_ID_PATTERN, Checkpoint, load_checkpoint
+from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from tbmsim.feedback import EXPORT_COLUMNS, OPTIONAL_COLUMNS
 from tbmsim.geology import generate_geology
@@ -83,6 +84,9 @@ class RetrainRequest:
     """Seed of the training and of the simulated next strokes."""
     only_model: bool = False
     """Use only feedback on recommendations this model made."""
+    site: SiteConfig | None = None
+    """The site to continue on (``--site``, e.g. ``trainer calibrate``'s); default the
+    model's own. The new model's manifest names it."""
     out_dir: Path = Path("models")
     """Parent folder of the new model's run folder."""
     model_id: str | None = None
@@ -343,6 +347,7 @@ def transitions_from_rows(
     seed: int = 0,
     only_model: bool = False,
     lives: dict[StrokeKey, list[float]] | None = None,
+    site: SiteConfig | None = None,
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
     """The usable transitions of export rows and, per reason, how many rows were skipped.
 
@@ -350,7 +355,8 @@ def transitions_from_rows(
     (``corrects``) is skipped. The next state is the machine's next stroke as stored
     (``lives``: (tbm_id, stroke) -> reported lives, default :func:`reported_lives` of the
     rows) where there is one that can follow, else one simulated stroke."""
-    site = checkpoint.site_config
+    # The simulated next strokes wear as the site retrained on (``--site``), else the model's.
+    site = site or checkpoint.site_config
     n = checkpoint.n_cutters
     skipped: Counter[str] = Counter()
     transitions: list[FeedbackTransition] = []
@@ -417,13 +423,17 @@ def transitions_from_rows(
 
 
 def load_feedback_transitions(
-    checkpoint: Checkpoint, source: str, seed: int = 0, only_model: bool = False
+    checkpoint: Checkpoint,
+    source: str,
+    seed: int = 0,
+    only_model: bool = False,
+    site: SiteConfig | None = None,
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
     """The usable transitions of ``source`` (:func:`feedback_rows`, the next states from
     :func:`stroke_lives`) and, per reason, how many rows were skipped."""
     rows = feedback_rows(source)
     return transitions_from_rows(
-        checkpoint, rows, seed, only_model, lives=stroke_lives(source, rows)
+        checkpoint, rows, seed, only_model, lives=stroke_lives(source, rows), site=site
     )
 
 
@@ -442,8 +452,14 @@ def retrain(request: RetrainRequest) -> Checkpoint:
             f"retrain: {parent.model_id} is {parent.algorithm}, an on-policy algorithm without a "
             "replay buffer; retrain needs TD3, DDPG or SAC"
         )
+    site = request.site or parent.site_config
+    if site.n_cutters != parent.n_cutters:
+        raise TrainerError(
+            f"--site: the site has {site.n_cutters} cutters, model {parent.model_id} "
+            f"{parent.n_cutters}; retrain keeps the model's cutterhead"
+        )
     transitions, skipped = load_feedback_transitions(
-        parent, request.feedback, seed=request.seed, only_model=request.only_model
+        parent, request.feedback, seed=request.seed, only_model=request.only_model, site=site
     )
     if not transitions:
         reasons = ", ".join(f"{count} {reason}" for reason, count in skipped.items()) or "no rows"
@@ -463,7 +479,7 @@ def retrain(request: RetrainRequest) -> Checkpoint:
     train_request = TrainRequest(
         preset=preset,
         preset_name=parent.manifest.preset_name,
-        site=parent.site_config,
+        site=site,
         out_dir=request.out_dir,
         model_id=model_id,
         seeds=[request.seed],
@@ -492,7 +508,7 @@ def retrain(request: RetrainRequest) -> Checkpoint:
         + "\n",
         encoding="utf-8",
     )
-    env = CutterChangingEnv(config=parent.site_config)
+    env = CutterChangingEnv(config=site)
     model = rebuild_sb3_model(
         parent, env, seed=request.seed, learning_starts=0,
         tensorboard_log=str(folder / "tensorboard"),

@@ -10,6 +10,7 @@ import pytest
 
 from tbmsim.actions import Plan, apply_plan, encode
 from tbmsim.checkpoint import load_checkpoint
+from tbmsim.config import SiteConfig
 from tbmsim.reward import bearing_failure, reward
 from trainer import retrain as retrain_module
 from trainer.__main__ import main
@@ -289,3 +290,34 @@ def test_a_file_that_is_not_a_feedback_export_is_refused_in_one_line(parent, tmp
     path.write_text("not json\n", encoding="utf-8")
     assert main(["retrain", str(parent), "--feedback", str(path), "--quiet"]) == 2
     assert f"{path} line 1: not JSON" in capsys.readouterr().err
+
+
+def test_retrain_continues_on_the_site_it_is_given(parent, tmp_path, small_site, capsys):
+    """``--site`` (a calibrated site, say): the new model trains and is named on it; a site
+    with another cutterhead is refused in one line."""
+    from tbmsim.config import save_config
+
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
+    faster = small_site.with_overrides(cutter_life=20_000.0, blocky_rate_scale=2.0)
+    save_config(faster, tmp_path / "calibrated.yaml")
+    out = tmp_path / "models"
+    args = ["retrain", str(parent), "--feedback", url, "--site", str(tmp_path / "calibrated.yaml"),
+            "--timesteps", "100", "--eval-every", "100", "--eval-episodes", "1",
+            "--test-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    child = load_checkpoint(out / "parent-r1")
+    assert child.site_config == faster and child.manifest.parent_model_id == "parent"
+    # The simulated next stroke (stroke 4 has none stored after it) wears as the new site.
+    on_parent, _ = retrain_module.load_feedback_transitions(load_checkpoint(parent), url, seed=4)
+    on_site, _ = retrain_module.load_feedback_transitions(load_checkpoint(parent), url, seed=4,
+                                                          site=faster)
+    assert np.all(on_site[1].next_observation <= on_parent[1].next_observation)
+    assert not np.array_equal(on_site[1].next_observation, on_parent[1].next_observation)
+    np.testing.assert_array_equal(on_site[0].next_observation, on_parent[0].next_observation)
+
+    save_config(SiteConfig(), tmp_path / "big.yaml")
+    args[args.index(str(tmp_path / "calibrated.yaml"))] = str(tmp_path / "big.yaml")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--site: the site has 41 cutters, model parent 5" in err
+    assert len(err.splitlines()) == 1
