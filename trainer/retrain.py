@@ -11,12 +11,15 @@ accepted or modified recommendation is one transition:
   ``modified``);
 - reward: ``tbmsim.reward`` of that plan (``tbmsim.actions.apply_plan``), the bearing check on
   the ``blocky_broken`` cutters the request reported;
-- next state: one simulated stroke of wear on the state after the plan, from a geology seeded by
-  ``--seed`` and the feedback row's id (the service does not hold the next measurement);
+- next state: the machine's next stroke as the service stored it (the lives reported at
+  ``stroke + 1`` of the same ``tbm_id``: every stored stroke from a database, the exported rows'
+  own from a file), where there is one that can follow the plan; else one simulated stroke of
+  wear on the state after the plan, from a geology seeded by ``--seed`` and the row's id;
 - done: False (a drive does not end at a cutter change).
 
-Rejected rows say nothing about what was done and are not used. Only off-policy agents (TD3,
-DDPG, SAC) have a replay buffer; PPO and A2C are refused.
+Only the decision in force on a recommendation counts: a row that a later correction supersedes
+(its ``corrects``) is skipped. Rejected rows say nothing about what was done and are not used.
+Only off-policy agents (TD3, DDPG, SAC) have a replay buffer; PPO and A2C are refused.
 """
 
 from __future__ import annotations
@@ -37,8 +40,9 @@ from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
 from tbmsim.actions import PlanError, apply_plan, encode, plan_from_json
 from tbmsim.checkpoint import MODEL_ID_PATTERN, Checkpoint, load_checkpoint
+from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
-from tbmsim.feedback import EXPORT_COLUMNS
+from tbmsim.feedback import EXPORT_COLUMNS, OPTIONAL_COLUMNS
 from tbmsim.geology import generate_geology
 from tbmsim.reward import bearing_failure, reward
 from trainer.agents import rebuild_sb3_model
@@ -80,6 +84,9 @@ class RetrainRequest:
     """Seed of the training and of the simulated next strokes."""
     only_model: bool = False
     """Use only feedback on recommendations this model made."""
+    site: SiteConfig | None = None
+    """The site to continue on (``--site``, e.g. ``trainer calibrate``'s); default the
+    model's own. The new model's manifest names it."""
     out_dir: Path = Path("models")
     """Parent folder of the new model's run folder."""
     model_id: str | None = None
@@ -101,6 +108,8 @@ class FeedbackTransition:
     action: np.ndarray
     reward: float
     next_observation: np.ndarray
+    measured_next: bool = False
+    """The next state is the machine's next stored stroke (else one simulated stroke)."""
 
 
 # The service's two tables, as far as the export reads them: a Core description of the
@@ -131,6 +140,7 @@ _FEEDBACK = table(
     column("operator", String),
     column("comment", String),
     column("created_at", DateTime),
+    column("corrects", Integer),
 )
 
 
@@ -143,7 +153,9 @@ def _utc_iso(moment: datetime | str) -> str:
     return moment.astimezone(UTC).isoformat()
 
 
-def _open_database(url: str) -> Engine:
+def open_service_database(url: str) -> Engine:
+    """An engine on the service's database URL; a URL that is not one, or a SQLite file that
+    does not exist, is a :class:`TrainerError` (SQLite would silently create an empty one)."""
     try:
         parsed = make_url(url)
     except ArgumentError:
@@ -162,11 +174,11 @@ def _open_database(url: str) -> Engine:
 
 def _database_rows(url: str) -> list[dict[str, Any]]:
     """The export rows of the service's database, oldest feedback first."""
-    engine = _open_database(url)
+    engine = open_service_database(url)
     r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
     query = (
         select(
-            f.id, f.created_at, f.decision, f.operator, f.comment, f.performed,
+            f.id, f.created_at, f.decision, f.operator, f.comment, f.performed, f.corrects,
             r.id.label("rec_id"), r.created_at.label("rec_created_at"), r.tbm_id, r.stroke,
             r.model_id, r.algorithm, r.cutter_life, r.blocky_broken, r.replace, r.move,
             r.estimated_reward, r.do_nothing_reward, r.q_value, r.baseline,
@@ -210,6 +222,7 @@ def _database_rows(url: str) -> list[dict[str, Any]]:
             "baseline_replace": baseline.get("replace"),
             "baseline_move": baseline.get("move"),
             "baseline_reward": baseline.get("estimated_reward"),
+            "corrects": row["corrects"],
         })
     return out
 
@@ -231,13 +244,44 @@ def _jsonl_rows(path: Path) -> Iterator[dict[str, Any]]:
                 raise TrainerError(f"--feedback: {path} line {number}: not JSON: {err}") from None
             if not isinstance(row, dict):
                 raise TrainerError(f"--feedback: {path} line {number}: not a JSON object")
-            missing = [name for name in EXPORT_COLUMNS if name not in row]
+            missing = [
+                name for name in EXPORT_COLUMNS if name not in row and name not in OPTIONAL_COLUMNS
+            ]
             if missing:
                 raise TrainerError(
                     f"--feedback: {path} line {number}: not a feedback export row (no "
                     f"{', '.join(missing)})"
                 )
+            for name in OPTIONAL_COLUMNS:
+                row.setdefault(name, None)
             yield row
+
+
+def _database_lives(url: str, tbm_ids: set[str]) -> dict[StrokeKey, list[float]]:
+    """The lives every stored stroke of these machines reported (feedback or not)."""
+    if not tbm_ids:
+        return {}
+    engine = open_service_database(url)
+    r = _RECOMMENDATIONS.c
+    query = select(r.tbm_id, r.stroke, r.cutter_life).where(
+        r.tbm_id.in_(sorted(tbm_ids)), r.stroke.is_not(None)
+    )
+    try:
+        with engine.connect() as conn:
+            return {(t, int(k)): life for t, k, life in conn.execute(query)}
+    except SQLAlchemyError as err:
+        first = str(err).splitlines()[0]
+        raise TrainerError(f"--feedback: cannot read the strokes: {first}") from None
+    finally:
+        engine.dispose()
+
+
+def stroke_lives(source: str, rows: list[dict[str, Any]]) -> dict[StrokeKey, list[float]]:
+    """What each stored (tbm_id, stroke) reported: from the database every stroke of the
+    machines in ``rows``; from an export file the rows' own."""
+    if "://" in source:
+        return _database_lives(source, {row["tbm_id"] for row in rows if row["tbm_id"]})
+    return reported_lives(rows)
 
 
 def feedback_rows(source: str) -> list[dict[str, Any]]:
@@ -265,20 +309,65 @@ def _performed_plan(row: dict[str, Any]):
     )
 
 
+StrokeKey = tuple[str, int]
+
+
+def reported_lives(rows: list[dict[str, Any]]) -> dict[StrokeKey, list[float]]:
+    """The lives each (tbm_id, stroke) of the rows reported: where the export is all there is,
+    the next stroke's state is known where that stroke has feedback too."""
+    return {
+        (row["tbm_id"], int(row["stroke"])): row["cutter_life"]
+        for row in rows
+        if row.get("tbm_id") is not None and row.get("stroke") is not None
+    }
+
+
+def _measured_next(
+    row: dict[str, Any], after_plan: np.ndarray, lives: dict[StrokeKey, list[float]]
+) -> np.ndarray | None:
+    """The machine's next stored stroke's lives, where it has one that can follow this stroke
+    (as many cutters, none with more life than the plan left it)."""
+    if row.get("tbm_id") is None or row.get("stroke") is None:
+        return None
+    following = lives.get((row["tbm_id"], int(row["stroke"]) + 1))
+    if following is None:
+        return None
+    try:
+        measured = np.asarray(following, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if measured.shape != after_plan.shape or np.any(measured > after_plan + 1e-6):
+        return None
+    return measured
+
+
 def transitions_from_rows(
     checkpoint: Checkpoint,
     rows: list[dict[str, Any]],
     seed: int = 0,
     only_model: bool = False,
+    lives: dict[StrokeKey, list[float]] | None = None,
+    site: SiteConfig | None = None,
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
-    """The usable transitions of export rows and, per reason, how many rows were skipped."""
-    site = checkpoint.site_config
+    """The usable transitions of export rows and, per reason, how many rows were skipped.
+
+    Only the decision in force on a recommendation is used: a row that a later row corrects
+    (``corrects``) is skipped. The next state is the machine's next stroke as stored
+    (``lives``: (tbm_id, stroke) -> reported lives, default :func:`reported_lives` of the
+    rows) where there is one that can follow, else one simulated stroke."""
+    # The simulated next strokes wear as the site retrained on (``--site``), else the model's.
+    site = site or checkpoint.site_config
     n = checkpoint.n_cutters
     skipped: Counter[str] = Counter()
     transitions: list[FeedbackTransition] = []
     wear_per_rotation = site.rolling_distances / site.cutter_life
+    lives = reported_lives(rows) if lives is None else lives
+    superseded = {row.get("corrects") for row in rows} - {None}
     for row in rows:
         if only_model and row["model_id"] != checkpoint.model_id:
+            continue
+        if row["feedback_id"] in superseded:
+            skipped["superseded by a correction"] += 1
             continue
         decision = row["decision"]
         if decision == "rejected":
@@ -312,9 +401,12 @@ def transitions_from_rows(
         else:
             failed = bearing_failure(outcome.state, geology.blocky_broken[stroke])
         r = reward(outcome.state, outcome.replaced, outcome.moved, failed, site)
-        rotations = site.stroke_length / (geology.penetration[stroke] / 1000.0)
-        next_life = np.maximum(outcome.state - rotations * wear_per_rotation, 0.0)
-        next_life[geology.blocky_broken[stroke]] = 0.0
+        next_life = _measured_next(row, outcome.state, lives)
+        measured = next_life is not None
+        if next_life is None:
+            rotations = site.stroke_length / (geology.penetration[stroke] / 1000.0)
+            next_life = np.maximum(outcome.state - rotations * wear_per_rotation, 0.0)
+            next_life[geology.blocky_broken[stroke]] = 0.0
         transitions.append(
             FeedbackTransition(
                 feedback_id=int(row["feedback_id"]),
@@ -324,17 +416,25 @@ def transitions_from_rows(
                 action=action,
                 reward=float(r),
                 next_observation=checkpoint.observe(next_life, outcome.state),
+                measured_next=measured,
             )
         )
     return transitions, skipped
 
 
 def load_feedback_transitions(
-    checkpoint: Checkpoint, source: str, seed: int = 0, only_model: bool = False
+    checkpoint: Checkpoint,
+    source: str,
+    seed: int = 0,
+    only_model: bool = False,
+    site: SiteConfig | None = None,
 ) -> tuple[list[FeedbackTransition], Counter[str]]:
-    """The usable transitions of ``source`` (:func:`feedback_rows`) and, per reason, how many
-    rows were skipped."""
-    return transitions_from_rows(checkpoint, feedback_rows(source), seed, only_model)
+    """The usable transitions of ``source`` (:func:`feedback_rows`, the next states from
+    :func:`stroke_lives`) and, per reason, how many rows were skipped."""
+    rows = feedback_rows(source)
+    return transitions_from_rows(
+        checkpoint, rows, seed, only_model, lives=stroke_lives(source, rows), site=site
+    )
 
 
 def _next_model_id(parent: Checkpoint, out_dir: Path) -> str:
@@ -352,8 +452,14 @@ def retrain(request: RetrainRequest) -> Checkpoint:
             f"retrain: {parent.model_id} is {parent.algorithm}, an on-policy algorithm without a "
             "replay buffer; retrain needs TD3, DDPG or SAC"
         )
+    site = request.site or parent.site_config
+    if site.n_cutters != parent.n_cutters:
+        raise TrainerError(
+            f"--site: the site has {site.n_cutters} cutters, model {parent.model_id} "
+            f"{parent.n_cutters}; retrain keeps the model's cutterhead"
+        )
     transitions, skipped = load_feedback_transitions(
-        parent, request.feedback, seed=request.seed, only_model=request.only_model
+        parent, request.feedback, seed=request.seed, only_model=request.only_model, site=site
     )
     if not transitions:
         reasons = ", ".join(f"{count} {reason}" for reason, count in skipped.items()) or "no rows"
@@ -373,7 +479,7 @@ def retrain(request: RetrainRequest) -> Checkpoint:
     train_request = TrainRequest(
         preset=preset,
         preset_name=parent.manifest.preset_name,
-        site=parent.site_config,
+        site=site,
         out_dir=request.out_dir,
         model_id=model_id,
         seeds=[request.seed],
@@ -391,7 +497,8 @@ def retrain(request: RetrainRequest) -> Checkpoint:
                 "source": _source_label(request.feedback),
                 "used": [
                     {"feedback_id": t.feedback_id, "recommendation_id": t.recommendation_id,
-                     "decision": t.decision, "reward": t.reward}
+                     "decision": t.decision, "reward": t.reward,
+                     "next_state": "measured" if t.measured_next else "simulated"}
                     for t in transitions
                 ],
                 "skipped": dict(skipped),
@@ -401,7 +508,7 @@ def retrain(request: RetrainRequest) -> Checkpoint:
         + "\n",
         encoding="utf-8",
     )
-    env = CutterChangingEnv(config=parent.site_config)
+    env = CutterChangingEnv(config=site)
     model = rebuild_sb3_model(
         parent, env, seed=request.seed, learning_starts=0,
         tensorboard_log=str(folder / "tensorboard"),

@@ -10,6 +10,7 @@ import pytest
 
 from tbmsim.actions import Plan, apply_plan, encode
 from tbmsim.checkpoint import load_checkpoint
+from tbmsim.config import SiteConfig
 from tbmsim.reward import bearing_failure, reward
 from trainer import retrain as retrain_module
 from trainer.__main__ import main
@@ -33,8 +34,13 @@ def _make_database(path: Path, rows: list[tuple[dict, list[dict]]]) -> str:
             )
             session.add(rec)
             session.flush()
+            # Several decisions on one recommendation are a chain of corrections (issue 15).
+            corrects = None
             for feedback in feedback_rows:
-                session.add(models.Feedback(recommendation_id=rec.id, **feedback))
+                row = models.Feedback(recommendation_id=rec.id, corrects=corrects, **feedback)
+                session.add(row)
+                session.flush()
+                corrects = row.id
         session.commit()
     engine.dispose()
     return url
@@ -48,13 +54,18 @@ ACCEPTED = (
 MODIFIED = (
     {"stroke": 4, "cutter_life": [0.5, 0.4, 0.3, 0.2, 0.0], "blocky_broken": [],
      "replace": [4], "move": []},
-    [
-        {"decision": "modified", "performed": {"replace": [4, 3], "move": []}},
+    [{"decision": "modified", "performed": {"replace": [4, 3], "move": []}}],
+)
+# One decision per recommendation (issue 15): the rows that are skipped, each on its own stroke.
+SKIPPED = [
+    ({**MODIFIED[0], "stroke": 10 + k}, [decision])
+    for k, decision in enumerate([
         {"decision": "rejected", "performed": None},
         {"decision": "modified", "performed": {"replace": [9], "move": []}},
         {"decision": "modified", "performed": None},
-    ],
-)
+    ])
+]
+ROWS = [ACCEPTED, MODIFIED, *SKIPPED]
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +80,7 @@ def parent(tmp_path_factory, small_site_file) -> Path:
 
 
 def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     checkpoint = load_checkpoint(parent)
     transitions, skipped = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
     assert [t.decision for t in transitions] == ["accepted", "modified"]
@@ -88,10 +99,15 @@ def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
     np.testing.assert_array_equal(accepted.action, encode(plan, 5))
     np.testing.assert_array_equal(modified.action, encode(Plan.build([3, 4]), 5))
     np.testing.assert_allclose(accepted.observation, life.astype(np.float32))
-    # One stroke of wear after the plan: never more life than after the plan, and seeded.
-    assert np.all(accepted.next_observation <= outcome.state.astype(np.float32) + 1e-7)
+    # Stroke 3's next stroke (4) is stored: its reported lives are the next state. Stroke 4
+    # has none stored after it: one simulated stroke of wear, never more life than after the
+    # plan, and seeded.
+    assert accepted.measured_next and not modified.measured_next
+    np.testing.assert_allclose(accepted.next_observation, np.float32(MODIFIED[0]["cutter_life"]))
+    after_modified = apply_plan(np.array(MODIFIED[0]["cutter_life"]), Plan.build([3, 4])).state
+    assert np.all(modified.next_observation <= after_modified.astype(np.float32) + 1e-7)
     again, _ = retrain_module.load_feedback_transitions(checkpoint, url, seed=4)
-    np.testing.assert_array_equal(again[0].next_observation, accepted.next_observation)
+    np.testing.assert_array_equal(again[1].next_observation, modified.next_observation)
     own, _ = retrain_module.load_feedback_transitions(checkpoint, url, only_model=True)
     assert len(own) == 2  # the rows were recommended by "parent"
     checkpoint.manifest.model_id = "someone-else"
@@ -99,10 +115,32 @@ def test_transitions_follow_the_simulation(parent, tmp_path, small_site):
     assert others == []
 
 
+def test_only_the_decision_in_force_is_used(parent, tmp_path):
+    """A decision that a correction supersedes (issue 15) is not learned from: here the
+    operator first said 'accepted', then corrected it to 'rejected', and the other way round."""
+    corrected = [
+        (ACCEPTED[0], [{"decision": "accepted", "performed": None},
+                       {"decision": "rejected", "performed": None}]),
+        (MODIFIED[0], [{"decision": "rejected", "performed": None},
+                       {"decision": "modified", "performed": {"replace": [4, 3], "move": []}}]),
+    ]
+    url = _make_database(tmp_path / "feedback.sqlite", corrected)
+    rows = retrain_module.feedback_rows(url)
+    assert [(r["decision"], r["corrects"]) for r in rows] == [
+        ("accepted", None), ("rejected", rows[0]["feedback_id"]),
+        ("rejected", None), ("modified", rows[2]["feedback_id"]),
+    ]
+    transitions, skipped = retrain_module.load_feedback_transitions(load_checkpoint(parent), url)
+    assert [(t.feedback_id, t.decision) for t in transitions] == [
+        (rows[3]["feedback_id"], "modified")
+    ]
+    assert dict(skipped) == {"superseded by a correction": 2, "rejected": 1}
+
+
 def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
     parent, tmp_path, monkeypatch
 ):
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     seen = {}
     real_train_agent = retrain_module.train_agent
 
@@ -128,6 +166,7 @@ def test_retrain_puts_feedback_in_the_buffer_and_writes_a_child_model(
     assert child.manifest.command[3] == "retrain"
     used = json.loads((out / "parent-r1" / "feedback.json").read_text())
     assert [row["decision"] for row in used["used"]] == ["accepted", "modified"]
+    assert [row["next_state"] for row in used["used"]] == ["measured", "simulated"]
 
 
 @pytest.mark.parametrize(
@@ -182,7 +221,7 @@ def test_the_database_reader_gives_the_services_export_rows(tmp_path):
 
     from app.db import crud
 
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED, MODIFIED])
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
     engine = create_engine(url)
     with Session(engine) as session:
         exported = [
@@ -251,3 +290,34 @@ def test_a_file_that_is_not_a_feedback_export_is_refused_in_one_line(parent, tmp
     path.write_text("not json\n", encoding="utf-8")
     assert main(["retrain", str(parent), "--feedback", str(path), "--quiet"]) == 2
     assert f"{path} line 1: not JSON" in capsys.readouterr().err
+
+
+def test_retrain_continues_on_the_site_it_is_given(parent, tmp_path, small_site, capsys):
+    """``--site`` (a calibrated site, say): the new model trains and is named on it; a site
+    with another cutterhead is refused in one line."""
+    from tbmsim.config import save_config
+
+    url = _make_database(tmp_path / "feedback.sqlite", ROWS)
+    faster = small_site.with_overrides(cutter_life=20_000.0, blocky_rate_scale=2.0)
+    save_config(faster, tmp_path / "calibrated.yaml")
+    out = tmp_path / "models"
+    args = ["retrain", str(parent), "--feedback", url, "--site", str(tmp_path / "calibrated.yaml"),
+            "--timesteps", "100", "--eval-every", "100", "--eval-episodes", "1",
+            "--test-episodes", "0", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    child = load_checkpoint(out / "parent-r1")
+    assert child.site_config == faster and child.manifest.parent_model_id == "parent"
+    # The simulated next stroke (stroke 4 has none stored after it) wears as the new site.
+    on_parent, _ = retrain_module.load_feedback_transitions(load_checkpoint(parent), url, seed=4)
+    on_site, _ = retrain_module.load_feedback_transitions(load_checkpoint(parent), url, seed=4,
+                                                          site=faster)
+    assert np.all(on_site[1].next_observation <= on_parent[1].next_observation)
+    assert not np.array_equal(on_site[1].next_observation, on_parent[1].next_observation)
+    np.testing.assert_array_equal(on_site[0].next_observation, on_parent[0].next_observation)
+
+    save_config(SiteConfig(), tmp_path / "big.yaml")
+    args[args.index(str(tmp_path / "calibrated.yaml"))] = str(tmp_path / "big.yaml")
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--site: the site has 41 cutters, model parent 5" in err
+    assert len(err.splitlines()) == 1
