@@ -13,6 +13,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from tbmsim.checkpoint import (
     SCHEMA_VERSION,
@@ -33,10 +34,29 @@ SCHEMA_1 = {
 
 
 def _schema_1_folder(tmp_path: Path, model_id: str) -> Path:
+    """The schema-1 manifest with weights of its shapes: the shipped model's where it still
+    ships, else (bc-urgency-0, research-made, removed in issue 14) a TD3 policy of the same
+    network, whose SHA-256 the copied manifest then names."""
     folder = tmp_path / model_id
     folder.mkdir()
-    shutil.copy(REPO / "models" / model_id / "policy.pt", folder / "policy.pt")
-    shutil.copy(SCHEMA_1[model_id], folder / "manifest.json")
+    shipped = REPO / "models" / model_id / "policy.pt"
+    if shipped.exists():
+        shutil.copy(shipped, folder / "policy.pt")
+        shutil.copy(SCHEMA_1[model_id], folder / "manifest.json")
+        return folder
+    from service_fixtures import SpacesOnly
+    from stable_baselines3 import TD3
+
+    from tbmsim.checkpoint.files import save_tensors
+    from trainer.agents import policy_weights
+
+    raw = json.loads(SCHEMA_1[model_id].read_text())
+    (obs,), (actions,) = raw["observation_shape"], raw["action_shape"]
+    n = round(actions**0.5)
+    agent = TD3("MlpPolicy", SpacesOnly(obs, n), seed=0, device="cpu",
+                policy_kwargs={"net_arch": raw["net_arch"], "activation_fn": torch.nn.ReLU})
+    raw["weights_sha256"] = save_tensors(policy_weights(agent), folder / "policy.pt")
+    (folder / "manifest.json").write_text(json.dumps(raw, indent=2), encoding="utf-8")
     return folder
 
 
@@ -59,7 +79,8 @@ def test_a_schema_1_manifest_still_loads_typed(tmp_path, model_id):
     assert evaluation.best_rule_spec is None  # schema 1 named the rule only
     assert evaluation.model.mean_reward == raw["evaluation"]["model"]["mean_reward"]
     # The file itself is left as it was.
-    assert json.loads((checkpoint.path / "manifest.json").read_text()) == raw
+    written = json.loads((checkpoint.path / "manifest.json").read_text())
+    assert written == {**raw, "weights_sha256": written["weights_sha256"]}
 
 
 def test_upgrade_manifest_rewrites_schema_1_with_the_rules_kind_and_params(tmp_path, capsys):
