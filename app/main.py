@@ -17,7 +17,8 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
-from app.api import errors, metrics
+from app.api import errors, metrics, openapi
+from app.api.deps import keys_configured
 from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core import limits
 from app.core.config import Settings
@@ -35,8 +36,11 @@ DESCRIPTION = """Decision support for changing disc cutters on a TBM (TunnRL-CC)
 
 `POST /recommend` answers a cutterhead state with a trained policy's plan, scored by the
 simulation's reward (eq. 4-6) next to the best rule-based plan, and stores it; operators'
-feedback (`POST /feedback`) is exported for retraining. Write endpoints need `X-API-Key`
-when the service runs with `TBM_API_KEY`. Prometheus metrics: `GET /metrics`.
+feedback (`POST /feedback`) is exported for retraining. When the service runs with
+`TBM_API_KEY`, every write (`POST /recommend` included) and every read of operators' names and
+comments (feedback, export, recommendation history) needs a key in `X-API-Key`; a wrong key is
+refused like a missing one (401). The operations that need it declare it. Prometheus metrics:
+`GET /metrics`.
 """
 
 
@@ -92,11 +96,33 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         )
         or "none",
     )
+    _log_access(settings)
     try:
         yield
     finally:
         app.state.writer.close()
         database.dispose()
+
+
+def _log_access(settings: Settings) -> None:
+    if not keys_configured(settings):
+        # Fine for `make run` on a laptop; anywhere else anyone who reaches the port can post
+        # strokes for a real machine and read every operator's name and comment.
+        log.warning(
+            "TBM_API_KEY is not set: every route is open, writes and the reads of operators' "
+            "names and comments included; set TBM_API_KEY wherever others can reach the port"
+        )
+        return
+    roles = [
+        name.removesuffix("_key")
+        for name in ("recommend_key", "operator_key", "reader_key")
+        if getattr(settings, name) is not None
+    ]
+    log.info(
+        "TBM_API_KEY is set: every write and every read of feedback or recommendation history "
+        "needs X-API-Key; role keys: %s",
+        ", ".join(roles) or "none",
+    )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -126,6 +152,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics.install(app)
     # Added last, so outermost: even a refused oversized body gets its log line and request id.
     limits.install(app, settings.max_body_bytes)
+    openapi.install(app, settings)
     app.add_middleware(RequestLog)
     return app
 

@@ -7,10 +7,12 @@ ranges); their length is checked against the model's cutter count in the route, 
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
 
 from tbmsim.actions import Plan, plan_from_json
 
@@ -22,16 +24,56 @@ CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
 ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
 
 
-def no_nul(value: str | None) -> str | None:
-    # PostgreSQL text cannot hold U+0000: storing or even comparing with it is a driver error
-    # (a 500) while SQLite takes it; refused on both so that they answer alike.
-    if value is not None and "\x00" in value:
-        raise ValueError("must not contain the NUL character (U+0000)")
-    return value
+# What the service refuses in ids, names and free text, written as the patterns the schema
+# states, so that a client built from /openapi.json knows it and the validation is the schema's.
+# PostgreSQL text cannot hold U+0000 (storing or comparing with it is a driver error) while
+# SQLite takes it; ids and names are one line of printable text, so every control character
+# (U+0000-U+001F, U+007F) is refused there; a comment may hold line breaks and tabs, not NUL.
+NO_CONTROL = r"^[^\x00-\x1f\x7f]*$"
+NO_NUL = r"^[^\x00]*$"
+UUID_PATTERN = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"
+PATTERN_MESSAGES = {
+    NO_CONTROL: "must not contain control characters (U+0000-U+001F, U+007F)",
+    NO_NUL: "must not contain the NUL character (U+0000)",
+    UUID_PATTERN: "must be a UUID such as c0273a0c-e7b8-4551-bfa5-bae9fa17d21f",
+}
+"""The sentence a 422 gives for each pattern (app.api.errors), instead of the regex."""
+
+NoControl = Field(pattern=NO_CONTROL)
+TbmId = Annotated[str, Field(min_length=1, max_length=128), NoControl]
+OperatorName = Annotated[str, Field(max_length=200), NoControl]
+RecommendationId = Annotated[
+    str,
+    Field(
+        pattern=UUID_PATTERN,
+        json_schema_extra={"format": "uuid"},
+        description="The recommendation_id POST /recommend answered with.",
+    ),
+]
+
+# RFC 3339 (the schema's `date-time`): a full date, a time to the second and a zone. Stricter
+# than pydantic's datetime, which also takes numbers as Unix times ("0.5") and dates alone.
+_RFC3339 = re.compile(
+    r"\d{4}-\d{2}-\d{2}[Tt]\d{2}:\d{2}:\d{2}(\.\d+)?([Zz]|[+-]\d{2}:\d{2})", re.ASCII
+)
+DATE_TIME_MESSAGE = "must be an RFC 3339 date-time with a time zone, e.g. 2026-12-12T10:00:00Z"
 
 
-NoNul = AfterValidator(no_nul)
-TbmId = Annotated[str, Field(min_length=1, max_length=128), NoNul]
+def rfc3339(value: object) -> object:
+    if isinstance(value, datetime):
+        return value
+    if not isinstance(value, str) or _RFC3339.fullmatch(value) is None:
+        raise PydanticCustomError("datetime_format", DATE_TIME_MESSAGE)
+    text = value.upper().replace("Z", "+00:00")
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError as err:  # a 30th of February, a leap second, an hour 24
+        raise PydanticCustomError(
+            "datetime_format", "{rule} ({reason})", {"rule": DATE_TIME_MESSAGE, "reason": str(err)}
+        ) from None
+
+
+DateTime = Annotated[datetime, BeforeValidator(rfc3339)]
 Decision = Literal["accepted", "rejected", "modified"]
 RecommendedSource = Literal["model", "baseline"]
 
@@ -62,7 +104,10 @@ class MoveSpec(_Body):
 class PlanSpec(_Body):
     """A plan: cutters to replace and cutters to move inward."""
 
-    replace: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    # uniqueItems: a cutter listed twice is refused (Plan.validate), and the schema says so.
+    replace: list[CutterIndex] = Field(
+        default_factory=list, max_length=MAX_CUTTERS, json_schema_extra={"uniqueItems": True}
+    )
     move: list[MoveSpec] = Field(default_factory=list, max_length=MAX_CUTTERS)
 
     def to_plan(self) -> Plan:
@@ -87,6 +132,7 @@ class RecommendRequest(_Body):
     blocky_broken: list[CutterIndex] = Field(
         default_factory=list,
         max_length=MAX_CUTTERS,
+        json_schema_extra={"uniqueItems": True},
         description="Cutters that blocky rock broke in the last stroke (bearing-failure term).",
     )
     tbm_id: TbmId | None = Field(None, description="Which machine; links successive strokes.")
@@ -100,7 +146,9 @@ class RecommendRequest(_Body):
 
 class EvaluateRequest(PlanSpec):
     cutter_life: list[Life] = Field(min_length=2, max_length=MAX_CUTTERS)
-    blocky_broken: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    blocky_broken: list[CutterIndex] = Field(
+        default_factory=list, max_length=MAX_CUTTERS, json_schema_extra={"uniqueItems": True}
+    )
     model: ModelId | None = Field(
         None, description="Model whose site settings score the plan; default: the active model."
     )
@@ -200,7 +248,30 @@ class Evaluation(PlanScore):
 
 
 class FeedbackCreate(_Body):
-    recommendation_id: Annotated[str, NoNul] = Field(min_length=1, max_length=64)
+    # The pairing of decision and performed, stated for clients (JSON Schema can say it);
+    # ``_performed_matches_decision`` enforces it.
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "anyOf": [
+                {
+                    "properties": {
+                        "decision": {"enum": ["accepted", "rejected"]},
+                        "performed": {"type": "null"},
+                    }
+                },
+                {
+                    "properties": {
+                        "decision": {"const": "modified"},
+                        "performed": {"type": "object"},
+                    },
+                    "required": ["performed"],
+                },
+            ]
+        },
+    )
+
+    recommendation_id: RecommendationId
     decision: Decision
     performed: PlanSpec | None = Field(
         None,
@@ -208,8 +279,8 @@ class FeedbackCreate(_Body):
         description="What was done instead; required when decision is 'modified', not allowed "
         "otherwise.",
     )
-    operator: Annotated[str | None, NoNul] = Field(None, max_length=200)
-    comment: Annotated[str | None, NoNul] = Field(None, max_length=MAX_TEXT)
+    operator: OperatorName | None = None
+    comment: str | None = Field(None, max_length=MAX_TEXT, pattern=NO_NUL)
 
     # A field validator (not a model validator) so that the error names ``performed``.
     @field_validator("performed")

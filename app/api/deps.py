@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hmac
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -69,25 +70,59 @@ RecommendServicesDep = Annotated[RecommendServices, Depends(get_recommend_servic
 api_key_header = APIKeyHeader(
     name="X-API-Key",
     auto_error=False,
-    description="Needed by write endpoints when the service runs with TBM_API_KEY.",
+    description="Needed, when the service runs with TBM_API_KEY, by every write and by the "
+    "reads that hold operators' names and comments. TBM_API_KEY opens everything; the role "
+    "keys TBM_RECOMMEND_KEY, TBM_OPERATOR_KEY and TBM_READER_KEY open their own part.",
 )
 
-
-async def require_api_key(
-    settings: SettingsDep, api_key: Annotated[str | None, Security(api_key_header)]
-) -> None:
-    expected = settings.api_key
-    if expected is None:
-        return
-    # Constant-time comparison so the key cannot be guessed from response timings.
-    if api_key is None or not hmac.compare_digest(
-        api_key.encode("utf-8"), expected.get_secret_value().encode("utf-8")
-    ):
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            detail="missing or wrong X-API-Key header",
-            headers={"WWW-Authenticate": "X-API-Key"},
-        )
+# Which configured keys open which part of the API. The TBM's software only recommends; an
+# operator also gives feedback and reads it back (the page needs all three); a reader reads.
+SCOPES: dict[str, tuple[str, ...]] = {
+    "recommend": ("api_key", "recommend_key", "operator_key"),
+    "feedback": ("api_key", "operator_key"),
+    "read": ("api_key", "operator_key", "reader_key"),
+    "admin": ("api_key",),
+}
 
 
-WriteAccess = Depends(require_api_key)
+def keys_configured(settings: Settings) -> bool:
+    """Access control is on exactly when TBM_API_KEY is set (the role keys need it)."""
+    return settings.api_key is not None
+
+
+def _key_opens(settings: Settings, scope: str, presented: str | None) -> bool:
+    if presented is None:
+        return False
+    sent = presented.encode("utf-8")
+    granted = False
+    for name in SCOPES[scope]:
+        expected = getattr(settings, name)
+        if expected is not None:
+            # Constant-time comparison, and no early exit, so that response timings tell
+            # neither the key nor which of the keys matched.
+            granted |= hmac.compare_digest(sent, expected.get_secret_value().encode("utf-8"))
+    return granted
+
+
+def _require(scope: str) -> Callable[..., Awaitable[None]]:
+    async def require_key(
+        settings: SettingsDep, api_key: Annotated[str | None, Security(api_key_header)]
+    ) -> None:
+        if not keys_configured(settings):
+            return
+        # A wrong key is refused exactly like a missing one: 401, same body.
+        if not _key_opens(settings, scope, api_key):
+            raise HTTPException(
+                status.HTTP_401_UNAUTHORIZED,
+                detail="missing or wrong X-API-Key header",
+                headers={"WWW-Authenticate": "X-API-Key"},
+            )
+
+    require_key.__name__ = f"require_{scope}_key"
+    return require_key
+
+
+RecommendAccess = Depends(_require("recommend"))
+FeedbackAccess = Depends(_require("feedback"))
+ReadAccess = Depends(_require("read"))
+AdminAccess = Depends(_require("admin"))

@@ -14,8 +14,9 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
-from app.schemas import ErrorMessage
+from app.schemas import PATTERN_MESSAGES, ErrorMessage
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorMessage, "description": "Missing or wrong X-API-Key (TBM_API_KEY set)."},
@@ -51,6 +52,10 @@ def _clean(errors: Sequence[Any]) -> list[dict[str, Any]]:
             where = f" at character {loc[1]}" if len(loc) > 1 else ""
             msg = f"malformed JSON{where}" + (f": {reason}" if reason else "")
             loc = ["body"]
+        elif error.get("type") == "string_pattern_mismatch":
+            # Say the rule in words rather than quoting the regex (the schema has it).
+            pattern = (error.get("ctx") or {}).get("pattern")
+            msg = PATTERN_MESSAGES.get(pattern, msg)
         cleaned.append({"loc": loc, "msg": msg, "type": str(error["type"])})
     return cleaned
 
@@ -76,7 +81,29 @@ async def on_http_error(request: Request, exc: Exception) -> Response:
             status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
             content={"detail": detail, "message": f"body: {message}"},
         )
+    if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+        # Starlette's Allow names the methods of the first route on the path only; /feedback
+        # has a GET route and a POST route. RFC 9110 wants every method the resource takes.
+        methods = allowed_methods(request)
+        if methods:
+            exc = StarletteHTTPException(
+                exc.status_code, exc.detail, headers={"Allow": ", ".join(methods)}
+            )
     return await http_exception_handler(request, exc)
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods some route takes on this path, asked of the routes themselves (a route
+    matches a request fully only with a method it takes)."""
+    routes = request.app.router.routes
+    return [
+        method
+        for method in METHODS
+        if any(r.matches({**request.scope, "method": method})[0] == Match.FULL for r in routes)
+    ]
 
 
 def install(app: FastAPI) -> None:

@@ -11,7 +11,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 DEFAULT_DATABASE_URL = "sqlite:///data/recommender.sqlite"
@@ -29,7 +29,21 @@ class Settings(BaseSettings):
         None, description="Model id to serve by default (else models/DEFAULT, else the newest)."
     )
     api_key: SecretStr | None = Field(
-        None, description="When set, write endpoints need it in the X-API-Key header."
+        None,
+        description="When set, every write (POST /recommend included) and every read of "
+        "operators' names and comments needs a key in the X-API-Key header; this one grants "
+        "all. Unset: the service is open (a local `make run`), and says so at start-up.",
+    )
+    recommend_key: SecretStr | None = Field(
+        None, description="A key of the TBM's own software: POST /recommend only."
+    )
+    operator_key: SecretStr | None = Field(
+        None,
+        description="An operator's key: POST /recommend, POST /feedback and the reads of "
+        "feedback and history.",
+    )
+    reader_key: SecretStr | None = Field(
+        None, description="A reader's key: the reads of feedback and history only."
     )
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Comma-separated origins allowed by CORS."
@@ -69,11 +83,30 @@ class Settings(BaseSettings):
     def _upper_level(cls, value: object) -> object:
         return value.upper() if isinstance(value, str) else value
 
-    @field_validator("active_model", "api_key", "rule_settings", "fleet", mode="before")
+    @field_validator(
+        "active_model",
+        "api_key",
+        "recommend_key",
+        "operator_key",
+        "reader_key",
+        "rule_settings",
+        "fleet",
+        mode="before",
+    )
     @classmethod
     def _empty_is_unset(cls, value: object) -> object:
         # docker compose passes `TBM_API_KEY=` for an unset variable; that must not mean "".
         return None if value == "" else value
+
+    @model_validator(mode="after")
+    def _roles_need_the_api_key(self) -> Settings:
+        # A role key alone would leave every other route without any key that opens it, and
+        # "open unless TBM_API_KEY is set" stays the one rule to remember.
+        if self.api_key is None:
+            for name in ("recommend_key", "operator_key", "reader_key"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"TBM_{name.upper()} needs TBM_API_KEY to be set too")
+        return self
 
 
 @lru_cache

@@ -12,13 +12,21 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, HTTPException, Query, status
 from fastapi.responses import StreamingResponse
 
-from app.api.deps import DatabaseDep, WriteAccess
+from app.api.deps import DatabaseDep, FeedbackAccess, ReadAccess
 from app.api.errors import responses, validation_error
 from app.core.logging import note_model
 from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
-from app.schemas import Decision, FeedbackCreate, FeedbackPage, FeedbackRead, NoNul, PlanSpec
+from app.schemas import (
+    NO_CONTROL,
+    DateTime,
+    Decision,
+    FeedbackCreate,
+    FeedbackPage,
+    FeedbackRead,
+    PlanSpec,
+)
 from tbmsim.actions import PlanError
 
 router = APIRouter(prefix="/feedback", tags=["feedback"])
@@ -45,12 +53,13 @@ def _read(feedback: Feedback, rec: Recommendation) -> FeedbackRead:
     response_model=FeedbackRead,
     status_code=status.HTTP_201_CREATED,
     summary="Record what the operator did with a recommendation",
-    dependencies=[WriteAccess],
-    responses=responses(401, 404),
+    dependencies=[FeedbackAccess],
+    responses=responses(404),
 )
 def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead:
     with database.writing() as session:
-        rec = session.get(Recommendation, body.recommendation_id)
+        # Ids are stored as uuid4 strings in lower case; a UUID is the same in either case.
+        rec = session.get(Recommendation, body.recommendation_id.lower())
         if rec is None:
             raise HTTPException(
                 status.HTTP_404_NOT_FOUND,
@@ -80,10 +89,14 @@ def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead
 
 
 Since = Annotated[
-    datetime | None, Query(description="Only feedback created at or after this time (ISO 8601).")
+    DateTime | None,
+    Query(description="Only feedback created at or after this time (RFC 3339, with a zone)."),
 ]
-Until = Annotated[datetime | None, Query(description="Only feedback created before this time.")]
-ShortText = Annotated[str | None, Query(max_length=200), NoNul]
+Until = Annotated[
+    DateTime | None,
+    Query(description="Only feedback created before this time (RFC 3339, with a zone)."),
+]
+ShortText = Annotated[str | None, Query(max_length=200, pattern=NO_CONTROL)]
 
 
 def _filter(
@@ -95,11 +108,7 @@ def _filter(
     since: datetime | None,
     until: datetime | None,
 ) -> crud.FeedbackFilter:
-    for name, moment in (("since", since), ("until", until)):
-        if moment is not None and moment.tzinfo is None:
-            raise validation_error(
-                ("query", name), "give a time zone (e.g. 2026-12-12T10:00:00Z)", "naive_datetime"
-            )
+    # ``DateTime`` takes only RFC 3339 with a zone: no naive time reaches the query.
     return crud.FeedbackFilter(
         recommendation_id=recommendation_id,
         decision=decision,
@@ -111,7 +120,12 @@ def _filter(
     )
 
 
-@router.get("", response_model=FeedbackPage, summary="List feedback, oldest first, with filters")
+@router.get(
+    "",
+    response_model=FeedbackPage,
+    summary="List feedback, oldest first, with filters",
+    dependencies=[ReadAccess],
+)
 def list_feedback(
     database: DatabaseDep,
     recommendation_id: ShortText = None,
@@ -165,6 +179,7 @@ def _export_lines(
     "/export",
     summary="All matching feedback with its recommendation, for retraining",
     response_class=StreamingResponse,
+    dependencies=[ReadAccess],
     responses={
         200: {
             "description": "CSV (one row per feedback, lists as JSON) or JSON lines.",

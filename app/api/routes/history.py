@@ -12,10 +12,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, status
 
-from app.api.deps import DatabaseDep
+from app.api.deps import DatabaseDep, ReadAccess
 from app.api.errors import responses
 from app.db import crud
-from app.schemas import LifeSeries, NoNul, RecommendationRecord, TbmSummary
+from app.schemas import NO_CONTROL, LifeSeries, RecommendationRecord, TbmSummary
 
 router = APIRouter(prefix="/history", tags=["history"])
 
@@ -23,7 +23,7 @@ MAX_RECOMMENDATIONS = 200
 MAX_LIFE_POINTS = 1000
 
 TbmQuery = Annotated[
-    str, Query(min_length=1, max_length=128, description="Which machine."), NoNul
+    str, Query(min_length=1, max_length=128, pattern=NO_CONTROL, description="Which machine.")
 ]
 
 
@@ -37,10 +37,14 @@ def list_tbms(database: DatabaseDep) -> list[TbmSummary]:
     "/recommendations",
     response_model=list[RecommendationRecord],
     summary="Recent recommendations, newest first, with their feedback",
+    # Their feedback holds operators' names and comments.
+    dependencies=[ReadAccess],
 )
 def list_recommendations(
     database: DatabaseDep,
-    tbm_id: Annotated[str | None, Query(min_length=1, max_length=128), NoNul] = None,
+    tbm_id: Annotated[
+        str | None, Query(min_length=1, max_length=128, pattern=NO_CONTROL)
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_RECOMMENDATIONS)] = 20,
 ) -> list[RecommendationRecord]:
     with database.reading() as session:
@@ -51,6 +55,8 @@ def list_recommendations(
     "/latest",
     response_model=RecommendationRecord,
     summary="The last state a machine sent (through POST /recommend) and what was advised",
+    # With the feedback given on it: operators' names and comments.
+    dependencies=[ReadAccess],
     responses=responses(404),
 )
 def latest(database: DatabaseDep, tbm_id: TbmQuery) -> RecommendationRecord:

@@ -6,8 +6,7 @@ import asyncio
 
 from fastapi import APIRouter
 
-from app.api.deps import RegistryDep, WriteAccess
-from app.api.errors import responses
+from app.api.deps import AdminAccess, RegistryDep
 from app.schemas import ModelInfo, ModelList
 from app.services.registry import ModelSet
 
@@ -40,8 +39,7 @@ def list_models(registry: RegistryDep) -> ModelList:
     "/reload",
     response_model=ModelList,
     summary="Rescan the models folder; broken checkpoints are reported, never served",
-    dependencies=[WriteAccess],
-    responses=responses(401),
+    dependencies=[AdminAccess],
 )
 async def reload_models(registry: RegistryDep) -> ModelList:
     # Loading checkpoints reads and hashes files: off the event loop.

@@ -10,7 +10,7 @@ import numpy as np
 from fastapi import APIRouter, HTTPException, status
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import RecommendServicesDep, RegistryDep
+from app.api.deps import RecommendAccess, RecommendServicesDep, RegistryDep
 from app.api.errors import responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
@@ -128,6 +128,7 @@ async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np
     "/recommend",
     response_model=Recommendation,
     summary="The active (or named) model's plan for a cutterhead state, stored",
+    dependencies=[RecommendAccess],
     responses=responses(404, 503),
 )
 async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Recommendation:
