@@ -19,8 +19,23 @@ from tbmsim.actions import Plan, plan_from_json
 MAX_CUTTERS = 1024
 MAX_TEXT = 2000
 
-Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
+
+def json_number(value: object) -> object:
+    # The schema says number or integer; pydantic's lax mode would also take true/false and
+    # numeric strings ("5") as numbers. An integral float (6.0) stays: JSON Schema calls it an
+    # integer too, and pydantic takes it as one.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise PydanticCustomError(
+            "number_type",
+            "Input should be a number, not {kind}",
+            {"kind": "a boolean" if isinstance(value, bool) else type(value).__name__},
+        )
+    return value
+
+
+Number = BeforeValidator(json_number)
+Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False), Number]
+CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS), Number]
 ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
 
 
@@ -136,7 +151,9 @@ class RecommendRequest(_Body):
         description="Cutters that blocky rock broke in the last stroke (bearing-failure term).",
     )
     tbm_id: TbmId | None = Field(None, description="Which machine; links successive strokes.")
-    stroke: int | None = Field(None, ge=0, le=10**9, description="Stroke number, for the record.")
+    stroke: Annotated[int, Field(ge=0, le=10**9), Number] | None = Field(
+        None, description="Stroke number, for the record."
+    )
 
     @field_validator("blocky_broken")
     @classmethod

@@ -69,9 +69,7 @@ def _plan_rule_examples(prefix: list[str]) -> dict[str, Any]:
         },
         "replaced_and_moved": {
             "summary": "one cutter both replaced and moved",
-            "value": _error(
-                [*prefix, "move"], "cutter 4 is both replaced and moved", "plan_rule"
-            ),
+            "value": _error([*prefix, "move"], "cutter 4 is both replaced and moved", "plan_rule"),
         },
     }
 
@@ -83,9 +81,7 @@ PLAN_RULES = (
 )
 
 
-def _unprocessable(
-    description: str, examples: dict[str, Any]
-) -> Callable[[dict[str, Any]], None]:
+def _unprocessable(description: str, examples: dict[str, Any]) -> Callable[[dict[str, Any]], None]:
     def document(operation: dict[str, Any]) -> None:
         response = operation.setdefault("responses", {}).setdefault("422", {})
         response["description"] = f"Validation error. {description}"
