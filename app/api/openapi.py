@@ -227,6 +227,43 @@ def _document_rules(schema: dict[str, Any], models: ModelSet | None) -> None:
     )(paths["/feedback"]["post"])
 
 
+def _example_state(n: int) -> list[float]:
+    life = [1.0] * n
+    life[n - 1], life[n // 2] = 0.05, 0.0
+    return life
+
+
+def _request_examples(schema: dict[str, Any], models: ModelSet | None) -> None:
+    """A request that each body operation answers with success (given the key), for clients
+    to start from; sized for the active model (the default site before start-up)."""
+    active = models.active if models is not None else None
+    n = active.n_cutters if active is not None else SiteConfig().n_cutters
+    examples = {
+        ("/recommend", "post"): {
+            "cutter_life": _example_state(n),
+            "blocky_broken": [n // 2],
+            "tbm_id": "TBM-1",
+            "stroke": 412,
+        },
+        ("/evaluate", "post"): {
+            "cutter_life": _example_state(n),
+            "replace": [n - 1, n // 2],
+            "move": [],
+            "blocky_broken": [n // 2],
+        },
+        ("/feedback", "post"): {
+            "recommendation_id": "c0273a0c-e7b8-4551-bfa5-bae9fa17d21f",
+            "decision": "modified",
+            "performed": {"replace": [n - 1], "move": []},
+            "operator": "kari",
+            "comment": "no time to move 38",
+        },
+    }
+    for (path, method), example in examples.items():
+        body = schema["paths"][path][method]["requestBody"]["content"]["application/json"]
+        body["example"] = example
+
+
 def _security(schema: dict[str, Any], settings: Settings) -> None:
     keyed = keys_configured(settings)
     for item in schema["paths"].values():
@@ -298,6 +335,7 @@ def served_schema(base: dict[str, Any], settings: Settings, models: ModelSet | N
     _security(schema, settings)
     _state_models(schema, models)
     _document_rules(schema, models)
+    _request_examples(schema, models)
     _links(schema)
     return schema
 

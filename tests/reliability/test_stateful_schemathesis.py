@@ -1,10 +1,9 @@
-"""Stateful property-based tests: schemathesis follows OpenAPI links from ``POST /recommend``
-(its ``recommendation_id`` and ``tbm_id``) into feedback and the history views, and from
-``POST /feedback`` into its listing, with the key; no 500, only documented statuses.
-
-The links are added to a copy of the app's spec here rather than in the routes: they are a
-testing aid, and the served spec stays as the service engineer wrote it. Hypothesis runs
-derandomized, so the run (and the figures it writes) are the same each time.
+"""Stateful property-based tests: schemathesis follows the served spec's OpenAPI links from
+``POST /recommend`` (its ``recommendation_id`` and ``tbm_id``) into feedback and the history
+views, from ``POST /feedback`` into its listing and export, and from ``/history/tbms`` to a
+machine's history, with the key and every check (``schemathesis_support.CHECKS``). The last test
+runs the command line an integrator would: all checks, all phases, a real server with a key.
+Hypothesis runs derandomized, so the run (and the figures it writes) are the same each time.
 """
 
 from __future__ import annotations
@@ -12,70 +11,20 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
+import re
 import sqlite3
 
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, settings
-from reliability_support import ACTIVE_ID, API_KEY, DEFAULT_N, SMALL_ID, SMALL_N
-from schemathesis.checks import not_a_server_error
-from schemathesis.specs.openapi.checks import (
-    content_type_conformance,
-    response_schema_conformance,
-    status_code_conformance,
-)
+from reliability_support import API_KEY, DEFAULT_N, start_server
+from schemathesis_support import CHECKS, config, run_cli
+from service_fixtures import free_port, stop, wait_ready
 
 from app.core.config import Settings
 from app.main import create_app
 
-CHECKS = [
-    not_a_server_error,
-    status_code_conformance,
-    content_type_conformance,
-    response_schema_conformance,
-]
 FEEDBACK_OP = "create_feedback_feedback_post"
-
-
-def with_links(spec: dict) -> dict:
-    spec = copy.deepcopy(spec)
-    # Schemathesis reads ``model`` and ``tbm_id`` as references to resources that no operation
-    # creates and then never starts a sequence at /recommend. Here the active model answers and
-    # ``before_call`` names one of two machines; the stateless tests in tests/app send every
-    # field with generated values.
-    for field in ("model", "tbm_id"):
-        del spec["components"]["schemas"]["RecommendRequest"]["properties"][field]
-    rec = spec["paths"]["/recommend"]["post"]["responses"]["200"]
-    rec["links"] = {
-        "FeedbackOnIt": {
-            "operationId": FEEDBACK_OP,
-            "requestBody": {"recommendation_id": "$response.body#/recommendation_id"},
-        },
-        "ItsFeedback": {
-            "operationId": "list_feedback_feedback_get",
-            "parameters": {"query.recommendation_id": "$response.body#/recommendation_id"},
-        },
-        "MachineLatest": {
-            "operationId": "latest_history_latest_get",
-            "parameters": {"query.tbm_id": "$response.body#/tbm_id"},
-        },
-        "MachineLife": {
-            "operationId": "life_history_life_get",
-            "parameters": {"query.tbm_id": "$response.body#/tbm_id"},
-        },
-    }
-    fb = spec["paths"]["/feedback"]["post"]["responses"]["201"]
-    fb["links"] = {
-        "Listed": {
-            "operationId": "list_feedback_feedback_get",
-            "parameters": {"query.recommendation_id": "$response.body#/recommendation_id"},
-        },
-        "Exported": {
-            "operationId": "export_feedback_feedback_export_get",
-            "parameters": {"query.recommendation_id": "$response.body#/recommendation_id"},
-        },
-    }
-    return spec
 
 
 def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
@@ -87,7 +36,20 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
             log_level="WARNING",
         )
     )
-    schema = schemathesis.openapi.from_dict(with_links(app.openapi()))
+    # Read from the started app (from_asgi runs its lifespan): the links and cutter counts are
+    # the served ones. Schemathesis reads ``model`` and ``tbm_id`` as references to resources
+    # that no operation creates and then never starts a sequence at /recommend; without them
+    # the active model answers and ``before_call`` names one of two machines (the stateless
+    # tests and the command line below send every field).
+    served = schemathesis.openapi.from_asgi("/openapi.json", app, config=config(API_KEY))
+    spec = copy.deepcopy(served.raw_schema)
+    request = spec["components"]["schemas"]["RecommendRequest"]
+    for field in ("model", "tbm_id"):
+        del request["properties"][field]
+    request["anyOf"] = [b for b in request["anyOf"] if "model" not in b.get("required", [])]
+    for branch in request["anyOf"]:
+        branch["properties"].pop("model", None)
+    schema = schemathesis.openapi.from_dict(spec, config=config(API_KEY))
     schema.app = app
     seen: dict[str, int] = {}
     issued: set[str] = set()
@@ -106,15 +68,10 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
                         conn.execute(f"DELETE FROM {table}")
 
         def before_call(self, case):
-            # A random cutter vector almost never has the model's length; half the generated
-            # states are cut or padded to it so that sequences get past POST /recommend.
+            # Two machines only, so that histories have several strokes to follow.
             body = case.body
             if case.path == "/recommend" and isinstance(body, dict):
                 body["tbm_id"] = f"S{len(str(body)) % 2}"
-            # A generated decision and plan rarely agree ("modified" needs a performed plan,
-            # the others refuse one). Where the link carried a real recommendation id over (a
-            # generated one is never among those issued), the rest of the body is made
-            # consistent, so that a followed link reaches 201.
             if (
                 case.path == "/feedback"
                 and case.method == "POST"
@@ -122,25 +79,6 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
                 and body.get("recommendation_id") in issued
             ):
                 linked.append(body["recommendation_id"])
-                body["decision"] = "rejected"
-                body.pop("performed", None)
-                for text in ("operator", "comment"):
-                    value = body.get(text)
-                    if not isinstance(value, str) or "\x00" in value or len(value) > 200:
-                        body.pop(text, None)
-            if case.path in ("/recommend", "/evaluate") and isinstance(body, dict):
-                life = body.get("cutter_life")
-                if isinstance(life, list) and len(life) % 2 == 0:
-                    n = SMALL_N if body.get("model") == SMALL_ID else DEFAULT_N
-                    body["cutter_life"] = (life + [0.5] * n)[:n]
-                    body["blocky_broken"] = [
-                        i for i in body.get("blocky_broken", []) if isinstance(i, int) and i < n
-                    ]
-                    if body.get("model") not in (SMALL_ID, ACTIVE_ID):
-                        body.pop("model", None)
-
-        def get_call_kwargs(self, case):
-            return {"headers": {"X-API-Key": API_KEY}}
 
         def after_call(self, response, case):
             key = f"{case.method} {case.path} {response.status_code}"
@@ -167,16 +105,18 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
             suppress_health_check=list(HealthCheck),
         )
     )
-    assert seen.get("POST /recommend 200", 0) > 0
+    assert seen.get("POST /recommend 200", 0) > 0, sorted(seen.items())
     # Whether Hypothesis follows the feedback link in a run depends on the service's answers
     # (fresh ids and timestamps), so the links themselves are also followed by hand, once,
     # exactly as the spec states them: a recommendation's id must make feedback that is then
     # listed and exported.
-    spec = with_links(app.openapi())
+    spec = app.openapi()
     to_feedback = spec["paths"]["/recommend"]["post"]["responses"]["200"]["links"]
     from_feedback = spec["paths"]["/feedback"]["post"]["responses"]["201"]["links"]
     with TestClient(app) as client:
-        recommendation = client.post("/recommend", json={"cutter_life": [0.5] * DEFAULT_N})
+        recommendation = client.post(
+            "/recommend", json={"cutter_life": [0.5] * DEFAULT_N}, headers={"X-API-Key": API_KEY}
+        )
         assert recommendation.status_code == 200
         body = {
             field: follow(expression, recommendation.json())
@@ -191,7 +131,7 @@ def test_linked_sequences_find_no_server_error(rel_models, tmp_path, figures):
                 name.removeprefix("query."): follow(expression, feedback.json())
                 for name, expression in from_feedback[link]["parameters"].items()
             }
-            listed = client.get(path, params=query)
+            listed = client.get(path, params=query, headers={"X-API-Key": API_KEY})
             assert listed.status_code == 200
             assert recommendation.json()["recommendation_id"] in listed.text
     figures(
@@ -214,3 +154,40 @@ def follow(expression: str, response_body: dict) -> object:
         assert isinstance(value, dict)
         value = value[part]
     return value
+
+
+def test_the_command_line_with_all_checks_and_phases_finds_nothing(rel_models, tmp_path, figures):
+    """The issue's command (fewer examples), against uvicorn with a key and two cutter counts."""
+    port = free_port()
+    server = start_server(
+        port,
+        f"sqlite:///{tmp_path / 'cli.sqlite'}",
+        rel_models,
+        tmp_path / "server.log",
+        TBM_API_KEY=API_KEY,
+        TBM_LOG_LEVEL="WARNING",
+    )
+    try:
+        wait_ready(port, server)
+        run = run_cli(
+            f"http://127.0.0.1:{port}/openapi.json",
+            API_KEY,
+            max_examples=8,
+            seed=20261215,
+            report=tmp_path / "junit.xml",
+        )
+    finally:
+        stop(server)
+    output = run.stdout + run.stderr
+    assert run.returncode == 0, output[-6000:]
+    assert "No issues found" in output, output[-6000:]
+    # Every phase ran, the stateful one along the served links.
+    for phase in ("Examples", "Coverage", "Fuzzing", "Stateful"):
+        assert re.search(rf"✅ +{phase}", output), (phase, output[-3000:])
+    links = re.search(r"API Links: +(\d+) covered", output)
+    assert links is not None and int(links.group(1)) > 0, output[-3000:]
+    cases = re.search(r"(\d+) generated, (\d+) passed", output)
+    figures(
+        "schemathesis_cli",
+        {"generated": int(cases.group(1)) if cases else None, "links_covered": int(links.group(1))},
+    )
