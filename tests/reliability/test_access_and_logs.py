@@ -1,8 +1,12 @@
 """Access with ``TBM_API_KEY`` and the request log.
 
-- Every route that changes state except ``/recommend`` (open by design, issue 4) needs the key:
-  refused with 401 for a missing, empty, wrong, truncated, extended or case-changed key, and a
-  refused request changes nothing. A new write route fails the inventory test until classified.
+- Every route is classified (a new one fails the inventory test until it is): with a key
+  configured every write (``POST /recommend`` included) and every read that holds operators'
+  names and comments needs one; each is tried with no key, a wrong key and the right key, and
+  with each role's key (recommend, operator, reader). A refused request changes nothing.
+- Refused alike: a missing, empty, wrong, truncated, extended or case-changed key (401, same
+  body). Without a key configured every route is open, the spec declares no key, and the
+  start-up log says so.
 - Keys are compared with ``hmac.compare_digest`` (spied on), never appear in any log line.
 - One JSON line per request on ``app.access`` with the request id (the client's, returned in
   ``X-Request-ID``), the model and the latency; no cutter vector in any line at INFO or above.
@@ -29,11 +33,11 @@ from reliability_support import (
 )
 from service_fixtures import free_port, stop, wait_ready
 
-KEYED_WRITES = {("POST", "/feedback"), ("POST", "/models/reload")}
-OPEN_POSTS = {("POST", "/recommend"), ("POST", "/evaluate")}
 # Distinctive values: if a cutter vector were logged, these digits would show up.
 MARK = 0.3141592
 STATE = [MARK] * (DEFAULT_N - 1) + [0.02]
+KEY = {"X-API-Key": API_KEY}
+TBM = "TBM-ACCESS"
 WRONG_KEYS = {
     "missing": None,
     "empty": "",
@@ -42,36 +46,146 @@ WRONG_KEYS = {
     "extended": API_KEY + "x",
     "case-changed": API_KEY.upper(),
 }
+ROLE_KEYS = {"recommend": "role-recommend-1", "operator": "role-operator-2",
+             "reader": "role-reader-3"}
+# Every route, and who may use it with keys configured: None is open to all; otherwise the
+# roles whose key opens it (TBM_API_KEY opens everything).
+ACCESS: dict[tuple[str, str], frozenset[str] | None] = {
+    ("POST", "/recommend"): frozenset({"recommend", "operator"}),
+    ("POST", "/feedback"): frozenset({"operator"}),
+    ("GET", "/feedback"): frozenset({"operator", "reader"}),
+    ("GET", "/feedback/export"): frozenset({"operator", "reader"}),
+    ("GET", "/history/recommendations"): frozenset({"operator", "reader"}),
+    ("GET", "/history/latest"): frozenset({"operator", "reader"}),
+    ("POST", "/models/reload"): frozenset(),
+    ("POST", "/evaluate"): None,
+    ("GET", "/models"): None,
+    ("GET", "/healthz"): None,
+    ("GET", "/readyz"): None,
+    ("GET", "/history/tbms"): None,
+    ("GET", "/history/life"): None,
+}
+# Not in the spec: the pages (what they show of people is tested below), metrics, the docs.
+UNLISTED_OPEN = [("GET", p) for p in ("/", "/ui/history", "/ui/models", "/metrics",
+                                      "/openapi.json", "/docs", "/static/js/api.js")]
 
 
-def test_every_state_changing_route_is_classified(make_app):
-    """From the OpenAPI spec: every non-GET operation is either keyed or known to be open, the
-    keyed ones declare the key, and without a key they refuse while the open ones answer."""
-    client = make_app(api_key=API_KEY)
+def _requests(rec_id: str) -> dict[tuple[str, str], dict]:
+    """A request each route answers with success (given the key)."""
+    query = {"params": {"tbm_id": TBM}}
+    return {
+        ("POST", "/recommend"): {"json": {"cutter_life": STATE, "tbm_id": TBM}},
+        ("POST", "/feedback"): {"json": {"recommendation_id": rec_id, "decision": "accepted"}},
+        ("GET", "/feedback"): {},
+        ("GET", "/feedback/export"): {},
+        ("GET", "/history/recommendations"): {},
+        ("GET", "/history/latest"): query,
+        ("POST", "/models/reload"): {},
+        ("POST", "/evaluate"): {"json": {"cutter_life": STATE}},
+        ("GET", "/models"): {},
+        ("GET", "/healthz"): {},
+        ("GET", "/readyz"): {},
+        ("GET", "/history/tbms"): {},
+        ("GET", "/history/life"): query,
+    }
+
+
+def _spec_operations(client) -> tuple[set, set]:
     spec = client.get("/openapi.json").json()
-    non_get, declared = set(), set()
+    operations, declared = set(), set()
     for path, item in spec["paths"].items():
         for method, operation in item.items():
-            if method in ("get", "head", "options", "parameters"):
-                continue
-            non_get.add((method.upper(), path))
+            operations.add((method.upper(), path))
             if any("APIKeyHeader" in req for req in operation.get("security", [])):
                 declared.add((method.upper(), path))
-    assert non_get == KEYED_WRITES | OPEN_POSTS
-    assert declared == KEYED_WRITES
-    rec = client.post("/recommend", json={"cutter_life": STATE})
-    assert rec.status_code == 200
-    assert client.post("/evaluate", json={"cutter_life": STATE}).status_code == 200
-    for method, path in KEYED_WRITES:
-        kwargs = _write_requests(rec.json()["recommendation_id"])[(method, path)]
-        assert client.request(method, path, **kwargs).status_code == 401
+                assert "401" in operation["responses"], path
+    return operations, declared
 
 
-def _write_requests(rec_id: str) -> dict[tuple[str, str], dict]:
-    return {
-        ("POST", "/feedback"): {"json": {"recommendation_id": rec_id, "decision": "accepted"}},
-        ("POST", "/models/reload"): {},
-    }
+def test_every_route_is_classified_and_declares_its_key(make_app):
+    client = make_app(api_key=API_KEY)
+    operations, declared = _spec_operations(client)
+    assert operations == set(ACCESS)
+    assert declared == {route for route, roles in ACCESS.items() if roles is not None}
+    spec = client.get("/openapi.json").json()
+    assert "APIKeyHeader" in spec["components"]["securitySchemes"]
+
+
+def _seeded(client, headers) -> str:
+    reply = client.post("/recommend", json={"cutter_life": STATE, "tbm_id": TBM}, headers=headers)
+    assert reply.status_code == 200, reply.text
+    rec_id = reply.json()["recommendation_id"]
+    reply = client.post("/feedback", json={"recommendation_id": rec_id, "decision": "rejected",
+                                           "operator": "kari", "comment": "secret note"},
+                        headers=headers)
+    assert reply.status_code == 201, reply.text
+    return rec_id
+
+
+def test_every_route_with_no_key_a_wrong_key_and_the_right_key(make_app, tmp_path):
+    url = f"sqlite:///{tmp_path / 'routes.sqlite'}"
+    client = make_app(api_key=API_KEY, database_url=url)
+    rec_id = _seeded(client, KEY)
+    for (method, path), kwargs in _requests(rec_id).items():
+        keyed = ACCESS[(method, path)] is not None
+        for name, key in (("no key", None), ("wrong key", "wrong-" + API_KEY)):
+            before = snapshot(url)
+            headers = {} if key is None else {"X-API-Key": key}
+            reply = client.request(method, path, headers=headers, **kwargs)
+            if keyed:
+                assert reply.status_code == 401, (method, path, name)
+                assert reply.json() == {"detail": "missing or wrong X-API-Key header"}
+                assert "kari" not in reply.text and "secret note" not in reply.text
+                assert snapshot(url) == before, (method, path, name)
+            else:
+                assert reply.status_code == 200, (method, path, name, reply.text)
+        reply = client.request(method, path, headers=KEY, **kwargs)
+        assert reply.status_code in (200, 201), (method, path, reply.text)
+    for method, path in UNLISTED_OPEN:
+        assert client.request(method, path).status_code == 200, path
+    # The history page is open, so it leaves the names and comments out.
+    page = client.get("/ui/history").text
+    assert rec_id in page and "kari" not in page and "secret note" not in page
+    assert 'id="people-hidden"' in page
+
+
+def test_each_role_key_opens_its_own_part(make_app, tmp_path):
+    client = make_app(
+        api_key=API_KEY,
+        database_url=f"sqlite:///{tmp_path / 'roles.sqlite'}",
+        **{f"{role}_key": key for role, key in ROLE_KEYS.items()},
+    )
+    rec_id = _seeded(client, KEY)
+    for (method, path), kwargs in _requests(rec_id).items():
+        roles = ACCESS[(method, path)]
+        for role, key in ROLE_KEYS.items():
+            reply = client.request(method, path, headers={"X-API-Key": key}, **kwargs)
+            allowed = roles is None or role in roles
+            assert (reply.status_code != 401) == allowed, (method, path, role, reply.status_code)
+            assert reply.status_code < 300 or not allowed, (method, path, role, reply.text)
+
+
+def test_a_role_key_without_the_api_key_is_refused_at_start(rel_models, tmp_path):
+    from app.core.config import Settings
+
+    with pytest.raises(ValueError, match="TBM_READER_KEY needs TBM_API_KEY"):
+        Settings(models_dir=rel_models, reader_key="r")
+
+
+def test_without_a_key_everything_is_open_and_the_log_says_so(make_app, tmp_path, caplog):
+    with caplog.at_level(logging.WARNING, logger="app"):
+        client = make_app(database_url=f"sqlite:///{tmp_path / 'open.sqlite'}")
+    assert any("TBM_API_KEY is not set: every route is open" in r.getMessage()
+               for r in caplog.records)
+    operations, declared = _spec_operations(client)
+    assert operations == set(ACCESS) and declared == set()
+    assert "securitySchemes" not in client.get("/openapi.json").json()["components"]
+    rec_id = _seeded(client, {})
+    for (method, path), kwargs in _requests(rec_id).items():
+        reply = client.request(method, path, **kwargs)
+        assert reply.status_code in (200, 201), (method, path, reply.text)
+    page = client.get("/ui/history").text
+    assert "kari" in page and "secret note" in page and 'id="people-hidden"' not in page
 
 
 def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, monkeypatch):
@@ -79,7 +193,8 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
     shutil.copytree(rel_models, models)
     url = f"sqlite:///{tmp_path / 'keyed.sqlite'}"
     client = make_app(api_key=API_KEY, models_dir=models, database_url=url)
-    rec_id = client.post("/recommend", json={"cutter_life": STATE}).json()["recommendation_id"]
+    rec_id = client.post("/recommend", json={"cutter_life": STATE},
+                         headers=KEY).json()["recommendation_id"]
     client.post("/feedback", json={"recommendation_id": rec_id, "decision": "rejected"},
                 headers={"X-API-Key": API_KEY})
     # A new model appears on disk; a refused reload must not load it.
@@ -98,7 +213,9 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
     monkeypatch.setattr(hmac, "compare_digest", spy)
     before = snapshot(url)
     tried = 0
-    for (method, path), kwargs in _write_requests(rec_id).items():
+    keyed = {route: kwargs for route, kwargs in _requests(rec_id).items()
+             if ACCESS[route] is not None}
+    for (method, path), kwargs in keyed.items():
         for name, key in WRONG_KEYS.items():
             headers = {} if key is None else {"X-API-Key": key}
             reply = client.request(method, path, headers=headers, **kwargs)
@@ -111,7 +228,7 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
     # Every key that was sent went through the constant-time comparison (a missing or empty
     # header has nothing to compare: FastAPI's APIKeyHeader gives None for both).
     sent = [k.encode() for k in WRONG_KEYS.values() if k]
-    assert [a for a, _ in compared] == sent * len(KEYED_WRITES)
+    assert [a for a, _ in compared] == sent * len(keyed)
     assert all(b == API_KEY.encode() for _, b in compared)
 
     compared.clear()
@@ -122,9 +239,7 @@ def test_write_endpoints_refuse_without_the_key(make_app, rel_models, tmp_path, 
     assert client.post("/models/reload", headers=ok).status_code == 200
     assert "late" in {m["id"] for m in client.get("/models").json()["models"]}
     assert len(compared) == 2
-    # Reads and /recommend stay open.
-    assert client.get("/feedback").status_code == 200
-    assert client.post("/recommend", json={"cutter_life": STATE}).status_code == 200
+    assert client.post("/evaluate", json={"cutter_life": STATE}).status_code == 200
 
 
 def test_the_page_asks_for_the_key_only_when_one_is_set(make_app, tmp_path):
@@ -143,7 +258,8 @@ def _access_lines(capture) -> list[dict]:
 
 def test_keys_are_never_logged(make_app, log_capture):
     client = make_app(api_key=API_KEY)
-    rec_id = client.post("/recommend", json={"cutter_life": STATE}).json()["recommendation_id"]
+    rec_id = client.post("/recommend", json={"cutter_life": STATE},
+                         headers=KEY).json()["recommendation_id"]
     for key in (API_KEY, "wrong-" + API_KEY, API_KEY[:-1]):
         for path, kwargs in (
             ("/feedback", {"json": {"recommendation_id": rec_id, "decision": "accepted"}}),
@@ -215,7 +331,7 @@ def test_real_uvicorn_writes_one_line_per_request_and_no_key(rel_models, tmp_pat
             for i in range(20):
                 rid = f"load-{i}"
                 reply = http.post("/recommend", json={"cutter_life": STATE, "tbm_id": "T1"},
-                                  headers={"X-Request-ID": rid})
+                                  headers={"X-Request-ID": rid, **KEY})
                 sent.append(rid)
                 assert reply.headers["x-request-id"] == rid
                 key = API_KEY if i % 2 else "wrong-" + API_KEY[:8]

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
 
-from app.api.deps import DatabaseDep, RegistryDep, SettingsDep
+from app.api.deps import DatabaseDep, RegistryDep, SettingsDep, keys_configured
 from app.db import crud
 from app.schemas import LifeSeries
 from app.services.advisor import held_out_of
@@ -99,7 +99,7 @@ def advisor_page(
             "models": page_models,
             "active_model": current.active_id,
             "machines": machines,
-            "api_key_required": settings.api_key is not None,
+            "api_key_required": keys_configured(settings),
         },
     )
 
@@ -182,6 +182,7 @@ def _position_line(series: LifeSeries, position: int) -> dict[str, Any]:
 def history_page(
     request: Request,
     database: DatabaseDep,
+    settings: SettingsDep,
     tbm_id: str | None = None,
     # Text, not int: a mistyped link must still give the page, not a JSON error body.
     position: Annotated[str | None, Query(max_length=8)] = None,
@@ -222,6 +223,9 @@ def history_page(
             "line": line,
             "n_cutters": series.n_cutters if series is not None else 0,
             "legend": [{"life": v / 4, "fill": life_colour(v / 4)} for v in range(5)],
+            # A server-rendered page has no key to check: with keys configured it shows no
+            # operator's name or comment (GET /feedback with a key lists them).
+            "people_hidden": keys_configured(settings),
             "broken_colour": BROKEN_COLOUR,
         },
     )
