@@ -50,7 +50,8 @@ def test_modified_feedback_keeps_the_performed_plan(client):
 
 def test_unknown_recommendation_is_404(client):
     response = client.post(
-        "/feedback", json={"recommendation_id": "0" * 36, "decision": "rejected"}
+        "/feedback",
+        json={"recommendation_id": "00000000-0000-4000-8000-000000000000", "decision": "rejected"},
     )
     assert response.status_code == 404
     assert "does not exist" in response.json()["detail"]
@@ -238,7 +239,12 @@ class TestApiKey:
         return make_client(api_key=API_KEY)
 
     def test_writes_need_the_key(self, locked):
-        rec = _recommend(locked)  # /recommend stays open
+        state = {"cutter_life": full_life()}
+        assert locked.post("/recommend", json=state).status_code == 401
+        assert locked.post("/recommend", json=state, headers={"X-API-Key": "no"}).status_code == 401
+        rec = locked.post("/recommend", json=state, headers={"X-API-Key": API_KEY}).json()[
+            "recommendation_id"
+        ]
         body = {"recommendation_id": rec, "decision": "accepted"}
         missing = locked.post("/feedback", json=body)
         assert missing.status_code == 401
@@ -248,15 +254,17 @@ class TestApiKey:
         unicode = locked.post("/feedback", json=body, headers={"X-API-Key": b"n\xe9"})
         assert unicode.status_code == 401
         assert locked.post("/models/reload").status_code == 401
-        assert locked.get("/feedback").json()["total"] == 0
+        assert locked.get("/feedback", headers={"X-API-Key": API_KEY}).json()["total"] == 0
         ok = locked.post("/feedback", json=body, headers={"X-API-Key": API_KEY})
         assert ok.status_code == 201
         reload = locked.post("/models/reload", headers={"X-API-Key": API_KEY})
         assert reload.status_code == 200
 
-    def test_reads_and_recommend_stay_open(self, locked):
-        assert locked.get("/feedback").status_code == 200
-        assert locked.get("/feedback/export").status_code == 200
+    def test_reads_of_names_need_the_key_the_others_stay_open(self, locked):
+        for path in ("/feedback", "/feedback/export"):
+            assert locked.get(path).status_code == 401
+            assert locked.get(path, headers={"X-API-Key": "no"}).status_code == 401
+            assert locked.get(path, headers={"X-API-Key": API_KEY}).status_code == 200
         assert locked.get("/models").status_code == 200
         assert locked.post("/evaluate", json={"cutter_life": full_life()}).status_code == 200
 

@@ -201,12 +201,16 @@ def test_metrics_count_requests(client):
     assert "http_request_duration_seconds" in text
 
 
-def test_openapi_and_docs(client):
+def test_openapi_and_docs(client, make_client):
     spec = client.get("/openapi.json").json()
     for path in ("/recommend", "/evaluate", "/feedback", "/feedback/export", "/models",
                  "/models/reload", "/healthz", "/readyz"):
         assert path in spec["paths"]
-    assert "X-API-Key" in json.dumps(spec["components"]["securitySchemes"])
+    # An open service declares no key; one with a key declares it where it is needed.
+    assert "securitySchemes" not in spec["components"]
+    keyed = make_client(api_key=API_KEY).get("/openapi.json").json()
+    assert "X-API-Key" in json.dumps(keyed["components"]["securitySchemes"])
+    assert "401" in keyed["paths"]["/recommend"]["post"]["responses"]
     assert "422" in spec["paths"]["/recommend"]["post"]["responses"]
     assert "404" in spec["paths"]["/recommend"]["post"]["responses"]
     assert client.get("/docs").status_code == 200
@@ -261,7 +265,7 @@ def test_two_apps_in_one_process_keep_their_own_database(make_client, tmp_path):
     rec = first.post("/recommend", json={"cutter_life": full_life()}).json()["recommendation_id"]
     assert first.post("/feedback", json={"recommendation_id": rec, "decision": "accepted"})
     assert first.get("/feedback").json()["total"] == 1
-    assert second.get("/feedback").json()["total"] == 0
+    assert second.get("/feedback", headers={"X-API-Key": API_KEY}).json()["total"] == 0
     missing = second.post(
         "/feedback",
         json={"recommendation_id": rec, "decision": "accepted"},
