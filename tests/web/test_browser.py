@@ -1,11 +1,12 @@
 """End to end in Debian's headless Chromium against a real uvicorn on loopback: enter a state,
-see the recommendation drawn, change one cutter and see the what-if reward change, submit
-feedback (with the API key the service asks for) and find the row in the database."""
+see the recommendation drawn (with the API key the service asks for, once per tab), change one
+cutter and see the what-if reward change, submit feedback and find the row in the database."""
 
 from __future__ import annotations
 
 import json
 import sqlite3
+import time
 from pathlib import Path
 
 import httpx
@@ -39,7 +40,11 @@ def page(chromium, live):
     assert errors == [], errors
 
 
-def _open(page, base: str) -> None:
+def _open(page, base: str, key: str | None = API_KEY) -> None:
+    """Open the advisor; with ``key``, as a tab that was given the key before (the prompt
+    itself is tested in test_the_key_is_asked_once_and_kept_for_the_tab)."""
+    if key is not None:
+        page.add_init_script(f"sessionStorage.setItem('tbm-api-key', {json.dumps(key)})")
     page.goto(f"{base}/")
     page.wait_for_selector("body[data-ready='true']")
 
@@ -59,11 +64,18 @@ def _whatif_settled(page) -> str:
 
 def test_recommend_modify_and_submit_feedback(page, live):
     base, database = live
-    _open(page, base)
+    _open(page, base, key=None)
     page.fill("#cutter-life", ", ".join(str(v) for v in LIFE))
     page.fill("#tbm-id", "TBM-E2E")
     page.fill("#stroke", "42")
     page.click("#recommend-btn")
+    # The service wants a key: a wrong one is refused and asked for again, then the right one.
+    page.wait_for_selector("#key-dialog[open]")
+    page.fill("#key-dialog-input", "wrong")
+    page.click("#key-dialog-ok")
+    page.wait_for_selector("#key-dialog[open]")  # asked again after the 401
+    page.fill("#key-dialog-input", API_KEY)
+    page.click("#key-dialog-ok")
     page.wait_for_selector("#result:not([hidden])")
 
     # The recommendation drawn: every cutter, the broken one crossed out, the plan on top.
@@ -117,17 +129,12 @@ def test_recommend_modify_and_submit_feedback(page, live):
     assert "Replace cutter 40" not in page.inner_text("#plan-list")
     assert page.is_disabled("#accept-btn")
 
-    # Submit it; the service wants a key: a wrong one is refused in words, then the right one.
+    # Submit it with the key the tab already holds: not asked again.
     page.fill("#operator", "Ana")
     page.fill("#feedback-comment", "left 40 for the next stop")
     page.click("#modified-btn")
-    page.wait_for_selector("#key-dialog[open]")
-    page.fill("#key-dialog-input", "wrong")
-    page.click("#key-dialog-ok")
-    page.wait_for_selector("#key-dialog[open]")  # asked again after the 401
-    page.fill("#key-dialog-input", API_KEY)
-    page.click("#key-dialog-ok")
     page.wait_for_selector("#feedback-status:not([hidden])")
+    assert page.locator("#key-dialog[open]").count() == 0
     assert "Feedback recorded" in page.inner_text("#feedback-status")
     assert "your plan submitted" in page.inner_text("#feedback-status")
     assert page.evaluate("sessionStorage.getItem('tbm-api-key')") == API_KEY
@@ -172,8 +179,11 @@ def test_latest_state_of_a_tbm_and_errors_in_words(page, live):
     sent = httpx.post(
         f"{base}/recommend",
         json={"cutter_life": LIFE, "tbm_id": "TBM-FIELD", "stroke": 7, "blocky_broken": [9]},
+        headers={"X-API-Key": API_KEY},
     ).json()
-    _open(page, base)
+    _open(page, base, key=None)
+    # The key typed into the form this time; a machine's latest state needs it too.
+    page.fill("#api-key", API_KEY)
 
     page.fill("#tbm-id", "NO-SUCH")
     page.click("#load-latest-btn")
@@ -200,8 +210,7 @@ def test_latest_state_of_a_tbm_and_errors_in_words(page, live):
     assert message.startswith("The service refused the request - stroke:")
     assert "{" not in message
 
-    # Reject the machine's recommendation, the key typed into the form this time.
-    page.fill("#api-key", API_KEY)
+    # Reject the machine's recommendation, with the key from the form.
     page.fill("#feedback-comment", "head blocked")
     page.click("#reject-btn")
     page.wait_for_selector("#feedback-status:not([hidden])")
@@ -240,5 +249,55 @@ def test_tablet_touch_changes_the_plan_and_the_page_fits(chromium, live):
         assert box is not None and box["width"] <= 768
         # Buttons big enough for a finger.
         assert page.locator("#accept-btn").bounding_box()["height"] >= 44
+    finally:
+        context.close()
+
+
+def test_the_key_is_asked_once_and_kept_for_the_tab(chromium, live):
+    base, database = live
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    try:
+        page = context.new_page()
+        page.set_default_timeout(15_000)
+        _open(page, base, key=None)
+        page.fill("#cutter-life", ", ".join(str(v) for v in LIFE))
+        page.fill("#tbm-id", "TBM-KEY")
+        # Cancelled: nothing is sent, and the page says why.
+        page.click("#recommend-btn")
+        page.wait_for_selector("#key-dialog[open]")
+        page.click("#key-dialog button[value='cancel']")
+        page.wait_for_selector("#error:not([hidden])")
+        assert "needs an API key" in page.inner_text("#error")
+        count = "SELECT COUNT(*) FROM recommendations WHERE tbm_id = 'TBM-KEY'"
+        assert _rows(database, count) == [(0,)]
+        # Given once, then kept: the next recommendation, and one after a reload, ask nothing.
+        page.click("#recommend-btn")
+        page.wait_for_selector("#key-dialog[open]")
+        page.fill("#key-dialog-input", API_KEY)
+        page.click("#key-dialog-ok")
+        page.wait_for_selector("#result:not([hidden])")
+        assert _rows(database, count) == [(1,)]
+        for stored, reload in ((2, False), (3, True)):
+            if reload:
+                page.reload()
+                page.wait_for_selector("body[data-ready='true']")
+                page.fill("#cutter-life", ", ".join(str(v) for v in LIFE))
+                page.fill("#tbm-id", "TBM-KEY")
+            page.click("#recommend-btn")
+            deadline = time.monotonic() + 15
+            while _rows(database, count) != [(stored,)] and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert _rows(database, count) == [(stored,)]
+            assert page.locator("#key-dialog[open]").count() == 0
+        assert page.evaluate("sessionStorage.getItem('tbm-api-key')") == API_KEY
+        assert page.evaluate("localStorage.length") == 0
+        assert context.cookies() == []
+        # Another tab has its own session storage: asked again.
+        other = context.new_page()
+        other.set_default_timeout(15_000)
+        _open(other, base, key=None)
+        other.fill("#cutter-life", ", ".join(str(v) for v in LIFE))
+        other.click("#recommend-btn")
+        other.wait_for_selector("#key-dialog[open]")
     finally:
         context.close()

@@ -340,7 +340,7 @@ async function recommend(ev) {
   const button = $("recommend-btn");
   button.disabled = true;
   try {
-    const rec = await request("POST", "/recommend", body);
+    const rec = await keyedRequest("POST", "/recommend", body);
     showRecommendation(rec, model, life, blocky);
   } catch (err) {
     showError(err instanceof ApiError ? err.message : `Unexpected problem: ${err.message}`);
@@ -357,7 +357,8 @@ async function loadLatest() {
     return;
   }
   try {
-    const rec = await request("GET", `/history/latest?tbm_id=${encodeURIComponent(tbm)}`);
+    // The stored recommendation carries its feedback (names, comments): keyed like feedback.
+    const rec = await keyedRequest("GET", `/history/latest?tbm_id=${encodeURIComponent(tbm)}`);
     $("cutter-life").value = rec.cutter_life.map((v) => Number(v.toFixed(4))).join(", ");
     $("blocky-broken").value = rec.blocky_broken.join(", ");
     $("stroke").value = rec.stroke ?? "";
@@ -405,6 +406,31 @@ function askKey() {
   });
 }
 
+// With a key configured the service wants one to recommend, to record feedback and to show a
+// machine's latest state: the page asks once, keeps it for this tab (sessionStorage) and asks
+// again only when the service refuses it.
+async function keyedRequest(method, path, body) {
+  const keyField = $("api-key");
+  if (keyField && keyField.value) storeKey(keyField.value);
+  const ask = async (refused) => {
+    const key = await askKey();
+    if (!key) {
+      throw refused || new ApiError("Not sent: this service needs an API key.", 401);
+    }
+    storeKey(key);
+    if (keyField) keyField.value = key;
+  };
+  if (pageData.api_key_required && !storedKey()) await ask(null);
+  try {
+    return await request(method, path, body, { withKey: true });
+  } catch (err) {
+    if (!(err instanceof ApiError) || err.status !== 401 || !pageData.api_key_required) throw err;
+    storeKey("");
+    await ask(err);
+    return request(method, path, body, { withKey: true });
+  }
+}
+
 async function sendFeedback(decision) {
   clearError();
   if (!state.rec) return;
@@ -414,31 +440,10 @@ async function sendFeedback(decision) {
   const comment = $("feedback-comment").value.trim();
   if (operator) body.operator = operator;
   if (comment) body.comment = comment;
-  const keyField = $("api-key");
-  if (keyField && keyField.value) storeKey(keyField.value);
-  if (pageData.api_key_required && !storedKey()) {
-    const key = await askKey();
-    if (!key) {
-      showError("Feedback not sent: this service needs an API key.");
-      return;
-    }
-    storeKey(key);
-  }
   const buttons = ["accept-btn", "reject-btn", "modified-btn"].map($);
   buttons.forEach((b) => { b.dataset.wasDisabled = String(b.disabled); b.disabled = true; });
   try {
-    let saved;
-    try {
-      saved = await request("POST", "/feedback", body, { withKey: true });
-    } catch (err) {
-      if (!(err instanceof ApiError) || err.status !== 401) throw err;
-      storeKey("");
-      const key = await askKey();
-      if (!key) throw err;
-      storeKey(key);
-      if (keyField) keyField.value = key;
-      saved = await request("POST", "/feedback", body, { withKey: true });
-    }
+    const saved = await keyedRequest("POST", "/feedback", body);
     const words = { accepted: "accepted", rejected: "rejected", modified: "your plan submitted" };
     const status = $("feedback-status");
     status.textContent =
