@@ -14,7 +14,8 @@
 # docker compose --profile trainer run -d optimizer --study site-td3 --trials 20 --seed 2 \
 #     --output /srv/presets/site-td3.yaml
 # docker compose --profile trainer run --rm optimizer --study site-td3 --report
-# Set TBM_API_KEY in the environment (or .env) to protect the write endpoints.
+# Set TBM_API_KEY in the environment (or .env) to protect every write and the reads of names and
+# comments (docs/service.md, "Who may do what"); without it the service is open.
 
 x-recommender: &recommender
   build: .
