@@ -41,22 +41,20 @@ ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0
 
 # What the service refuses in ids, names and free text, written as the patterns the schema
 # states, so that a client built from /openapi.json knows it and the validation is the schema's.
-# PostgreSQL text cannot hold U+0000 (storing or comparing with it is a driver error) while
-# SQLite takes it; ids and names are one line of printable text, so every control character
-# (U+0000-U+001F, U+007F) is refused there; a comment may hold line breaks and tabs, not NUL.
-NO_CONTROL = r"^[^\x00-\x1f\x7f]*$"
+# PostgreSQL text cannot hold U+0000 (storing or even comparing with it is a driver error, a
+# 500) while SQLite takes it: refused on both so that they answer alike. Other control
+# characters (line breaks, tabs) are stored as sent.
 NO_NUL = r"^[^\x00]*$"
 UUID_PATTERN = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"
 PATTERN_MESSAGES = {
-    NO_CONTROL: "must not contain control characters (U+0000-U+001F, U+007F)",
     NO_NUL: "must not contain the NUL character (U+0000)",
     UUID_PATTERN: "must be a UUID such as c0273a0c-e7b8-4551-bfa5-bae9fa17d21f",
 }
 """The sentence a 422 gives for each pattern (app.api.errors), instead of the regex."""
 
-NoControl = Field(pattern=NO_CONTROL)
-TbmId = Annotated[str, Field(min_length=1, max_length=128), NoControl]
-OperatorName = Annotated[str, Field(max_length=200), NoControl]
+NoNul = Field(pattern=NO_NUL)
+TbmId = Annotated[str, Field(min_length=1, max_length=128), NoNul]
+OperatorName = Annotated[str, Field(max_length=200), NoNul]
 RecommendationId = Annotated[
     str,
     Field(

@@ -153,27 +153,38 @@ def test_times_are_rfc3339_date_times_with_a_zone(client, path, name, value, ok)
     assert {"type": "string", "format": "date-time"} in parameter["schema"]["anyOf"]
 
 
-def test_ids_and_names_refuse_control_characters_and_the_schema_says_so(client):
+def test_ids_names_and_text_refuse_nul_and_the_schema_says_so(client):
     spec = _spec(client)
     pattern = spec["components"]["schemas"]["RecommendRequest"]["properties"]["tbm_id"]["anyOf"][
         0
     ]["pattern"]
-    assert re.fullmatch(pattern, "TBM 7 / Süd") and not re.search(pattern, "a\tb")
+    assert re.fullmatch(pattern, "TBM 7 / Süd\tline\n") and not re.search(pattern, "a\x00")
+    for name in ("operator", "comment"):
+        field = spec["components"]["schemas"]["FeedbackCreate"]["properties"][name]
+        assert field["anyOf"][0]["pattern"] == pattern
+    for path in ("/feedback", "/feedback/export", "/history/latest", "/history/recommendations"):
+        parameter = next(
+            p for p in spec["paths"][path]["get"]["parameters"] if p["name"] == "tbm_id"
+        )
+        patterns = [branch.get("pattern") for branch in parameter["schema"].get("anyOf", [])]
+        assert pattern in patterns + [parameter["schema"].get("pattern")], path
     rec = client.post("/recommend", json={"cutter_life": full_life(), "tbm_id": "T1"}).json()
-    for bad in ("a\x00", "a\x01b", "line\nbreak", "del\x7f"):
-        reply = client.post("/recommend", json={"cutter_life": full_life(), "tbm_id": bad})
-        assert reply.status_code == 422, bad
-        assert "control characters" in reply.json()["message"]
-        body = {"recommendation_id": rec["recommendation_id"], "decision": "accepted",
-                "operator": bad}
-        assert client.post("/feedback", json=body).status_code == 422
-        for path in ("/feedback", "/history/latest"):
-            assert client.get(path, params={"tbm_id": bad}).status_code == 422, (path, bad)
-    # A comment may hold line breaks and tabs, not NUL.
     body = {"recommendation_id": rec["recommendation_id"], "decision": "accepted"}
-    assert client.post("/feedback", json={**body, "comment": "a\x00"}).status_code == 422
-    ok = client.post("/feedback", json={**body, "comment": "two\nlines\tand a tab"})
-    assert ok.status_code == 201
+    for name in ("operator", "comment"):
+        reply = client.post("/feedback", json={**body, name: "a\x00b"})
+        assert reply.status_code == 422
+        assert reply.json()["message"] == f"{name}: must not contain the NUL character (U+0000)"
+    reply = client.post("/recommend", json={"cutter_life": full_life(), "tbm_id": "a\x00"})
+    assert reply.status_code == 422 and "NUL" in reply.json()["message"]
+    for path in ("/feedback", "/history/latest"):
+        assert client.get(path, params={"tbm_id": "a\x00"}).status_code == 422, path
+    # Other control characters are text like any other, stored as sent.
+    odd = "line\nbreak\tand \x1f unit separator"
+    assert client.post("/recommend", json={"cutter_life": full_life(), "tbm_id": odd}).json()[
+        "tbm_id"
+    ] == odd
+    ok = client.post("/feedback", json={**body, "operator": odd, "comment": odd})
+    assert ok.status_code == 201 and ok.json()["operator"] == odd
 
 
 def test_a_recommendation_id_is_a_uuid(client):

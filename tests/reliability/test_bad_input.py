@@ -93,7 +93,9 @@ def _cases(rec: str, small_rec: str) -> list[Case]:
     surrogate = json.dumps({"cutter_life": full, "tbm_id": "SURROGATE"})
     post("tbm_id surrogate", REC, _raw(surrogate.replace("SURROGATE", "\\udc00")), 422, "tbm_id")
     for sql in ("' OR '1'='1", "x'; DROP TABLE feedback; --", "1; DELETE FROM recommendations"):
-        post(f"sql rec id {sql}", FB, _json({**good_fb, "recommendation_id": sql}), 404, None)
+        # Not a UUID (the schema's format): refused before any lookup.
+        post(f"sql rec id {sql}", FB, _json({**good_fb, "recommendation_id": sql}), 422,
+             "recommendation_id")
         post(f"sql model {sql}", REC, _json({"cutter_life": full, "model": sql}), 422, "model")
         get(f"sql history {sql}", f"/history/latest?tbm_id={sql}", 404, None)
     get("NUL in query", "/feedback?operator=%00", 422, "operator")
@@ -151,7 +153,10 @@ def _cases(rec: str, small_rec: str) -> list[Case]:
     post("plan for other site", FB, _json(other_site), 422, "performed.replace")
     post("rec id too long", FB, _json({**good_fb, "recommendation_id": "r" * 65}),
          422, "recommendation_id")
-    post("unknown rec id", FB, _json({**good_fb, "recommendation_id": "r"}), 404, None)
+    unknown = "00000000-0000-4000-8000-000000000000"
+    post("unknown rec id", FB, _json({**good_fb, "recommendation_id": unknown}), 404, None)
+    post("rec id not a UUID", FB, _json({**good_fb, "recommendation_id": "r"}), 422,
+         "recommendation_id")
     get("GET on POST route", REC, 405, None)
     post("POST on GET route", "/healthz", {}, 405, None)
     return cases
@@ -160,8 +165,10 @@ def _cases(rec: str, small_rec: str) -> list[Case]:
 @pytest.fixture
 def seeded(make_app, backend_url):
     client = make_app(database_url=backend_url, api_key=API_KEY)
-    rec = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N, c3=0.0), "tbm_id": "T"})
-    small = client.post("/recommend", json={"cutter_life": _life(SMALL_N), "model": SMALL_ID})
+    rec = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N, c3=0.0), "tbm_id": "T"},
+                      headers=KEY)
+    small = client.post("/recommend", json={"cutter_life": _life(SMALL_N), "model": SMALL_ID},
+                        headers=KEY)
     rec_id, small_id = rec.json()["recommendation_id"], small.json()["recommendation_id"]
     for body in (
         {"recommendation_id": rec_id, "decision": "accepted", "operator": "A", "comment": "ok"},
@@ -193,7 +200,7 @@ def test_hostile_input_is_refused_and_changes_nothing(seeded, figures):
     assert wrong == []
     assert 500 not in statuses
     # SQL in a filter is a value, not SQL: nothing matches it.
-    listing = client.get("/feedback", params={"operator": "' OR '1'='1"})
+    listing = client.get("/feedback", params={"operator": "' OR '1'='1"}, headers=KEY)
     assert listing.status_code == 200 and listing.json()["total"] == 0
     assert snapshot(url) == before
     backend = "sqlite" if url.startswith("sqlite") else "postgresql"
@@ -226,16 +233,18 @@ def test_odd_but_valid_text_is_stored_exactly(seeded):
         assert reply.json()["comment"] == text
         sent.append((reply.json()["id"], operator, text))
         tbm = f"T-{i}-{text[:100]}"
-        reply = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N), "tbm_id": tbm})
+        reply = client.post("/recommend", json={"cutter_life": _life(DEFAULT_N), "tbm_id": tbm},
+                            headers=KEY)
         assert reply.status_code == 200 and reply.json()["tbm_id"] == tbm
-        assert client.get("/history/latest", params={"tbm_id": tbm}).json()["tbm_id"] == tbm
+        latest = client.get("/history/latest", params={"tbm_id": tbm}, headers=KEY)
+        assert latest.json()["tbm_id"] == tbm
     after = snapshot(url)
     # The rows stored before are untouched; the new ones hold exactly what was sent.
     assert after["feedback"][: len(before["feedback"])] == before["feedback"]
     assert set(before["recommendations"]) <= set(after["recommendations"])
     assert len(after["recommendations"]) == len(before["recommendations"]) + len(ODD_TEXT)
     for fid, operator, text in sent:
-        found = client.get("/feedback", params={"operator": operator}).json()["items"]
+        found = client.get("/feedback", params={"operator": operator}, headers=KEY).json()["items"]
         assert [(f["id"], f["comment"]) for f in found] == [(fid, text)]
 
 

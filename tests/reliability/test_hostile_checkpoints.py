@@ -83,7 +83,7 @@ def models(rel_models: Path, tmp_path: Path) -> Path:
 def _check_still_serving(client, plan_before: dict) -> None:
     listing = client.get("/models").json()
     assert listing["active_model"] == ACTIVE_ID
-    answer = client.post("/recommend", json=STATE)
+    answer = client.post("/recommend", json=STATE, headers=KEY)
     assert answer.status_code == 200
     body = answer.json()
     assert body["model"]["id"] == ACTIVE_ID
@@ -96,7 +96,7 @@ def test_hostile_weights_in_a_new_folder_and_in_the_active_one(
 ):
     marker = tmp_path / f"{case}-payload-ran"
     client = make_app(models_dir=models, api_key=API_KEY)
-    plan_before = client.post("/recommend", json=STATE).json()
+    plan_before = client.post("/recommend", json=STATE, headers=KEY).json()
     assert plan_before["replace"] == [DEFAULT_N - 1]
 
     # A new folder, named as the next DEFAULT: refused, the active model stays.
@@ -156,7 +156,7 @@ def test_wrong_shapes_and_broken_manifests_are_refused(
     models, make_app, log_capture, figures
 ):
     client = make_app(models_dir=models, api_key=API_KEY)
-    plan_before = client.post("/recommend", json=STATE).json()
+    plan_before = client.post("/recommend", json=STATE, headers=KEY).json()
     folders = []
     for name, changes in BAD_MANIFESTS.items():
         folder = _copy_model(models, ACTIVE_ID, f"bad-{name}", f"bad-{name}")
@@ -190,7 +190,7 @@ def test_wrong_shapes_and_broken_manifests_are_refused(
 def test_manifests_that_are_not_plain_files_do_not_hang_the_reload(models, make_app, figures):
     """A FIFO blocked the scan forever and a link to /dev/zero read until memory ran out."""
     client = make_app(models_dir=models, api_key=API_KEY)
-    plan_before = client.post("/recommend", json=STATE).json()
+    plan_before = client.post("/recommend", json=STATE, headers=KEY).json()
     for name in ("fifo", "dev-zero", "huge"):
         (models / f"odd-{name}").mkdir()
     os.mkfifo(models / "odd-fifo" / "manifest.json")

@@ -19,7 +19,7 @@ from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
 from app.schemas import (
-    NO_CONTROL,
+    NO_NUL,
     DateTime,
     Decision,
     FeedbackCreate,
@@ -96,7 +96,7 @@ Until = Annotated[
     DateTime | None,
     Query(description="Only feedback created before this time (RFC 3339, with a zone)."),
 ]
-ShortText = Annotated[str | None, Query(max_length=200, pattern=NO_CONTROL)]
+ShortText = Annotated[str | None, Query(max_length=200, pattern=NO_NUL)]
 
 
 def _filter(

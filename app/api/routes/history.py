@@ -15,7 +15,7 @@ from fastapi import APIRouter, HTTPException, Query, status
 from app.api.deps import DatabaseDep, ReadAccess
 from app.api.errors import responses
 from app.db import crud
-from app.schemas import NO_CONTROL, LifeSeries, RecommendationRecord, TbmSummary
+from app.schemas import NO_NUL, LifeSeries, RecommendationRecord, TbmSummary
 
 router = APIRouter(prefix="/history", tags=["history"])
 
@@ -23,7 +23,7 @@ MAX_RECOMMENDATIONS = 200
 MAX_LIFE_POINTS = 1000
 
 TbmQuery = Annotated[
-    str, Query(min_length=1, max_length=128, pattern=NO_CONTROL, description="Which machine.")
+    str, Query(min_length=1, max_length=128, pattern=NO_NUL, description="Which machine.")
 ]
 
 
@@ -42,9 +42,7 @@ def list_tbms(database: DatabaseDep) -> list[TbmSummary]:
 )
 def list_recommendations(
     database: DatabaseDep,
-    tbm_id: Annotated[
-        str | None, Query(min_length=1, max_length=128, pattern=NO_CONTROL)
-    ] = None,
+    tbm_id: Annotated[str | None, Query(min_length=1, max_length=128, pattern=NO_NUL)] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_RECOMMENDATIONS)] = 20,
 ) -> list[RecommendationRecord]:
     with database.reading() as session:
