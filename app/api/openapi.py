@@ -321,6 +321,11 @@ LINKS: dict[tuple[str, str, str], dict[str, Any]] = {
             "operationId": LIFE,
             "parameters": {"query.tbm_id": "$response.body#/0/tbm_id"},
         },
+        "FirstMachineNextStroke": {
+            "operationId": RECOMMEND,
+            "requestBody": {"tbm_id": "$response.body#/0/tbm_id"},
+            "description": "A recommendation for the first machine's next state.",
+        },
     },
 }
 

@@ -247,6 +247,9 @@ def test_links_lead_from_a_recommendation_and_from_the_machines(client):
     }
     tbms = paths["/history/tbms"]["get"]["responses"]["200"]["links"]
     assert tbms["FirstMachineLatest"]["parameters"] == {"query.tbm_id": "$response.body#/0/tbm_id"}
+    assert tbms["FirstMachineNextStroke"]["requestBody"] == {
+        "tbm_id": "$response.body#/0/tbm_id"
+    }
     feedback = paths["/feedback"]["post"]["responses"]["201"]["links"]
     for link in (*recommend.values(), *tbms.values(), *feedback.values()):
         assert link["operationId"] in ops
