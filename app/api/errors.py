@@ -18,8 +18,8 @@ from starlette.routing import Match
 
 from app.schemas import PATTERN_MESSAGES, ErrorMessage
 
+# 401 is not here: app.api.openapi declares it where a key is needed, and only when one is set.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorMessage, "description": "Missing or wrong X-API-Key (TBM_API_KEY set)."},
     404: {"model": ErrorMessage, "description": "Unknown model or recommendation."},
     503: {"model": ErrorMessage, "description": "No active model is loaded."},
 }
