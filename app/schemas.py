@@ -7,10 +7,12 @@ ranges); their length is checked against the model's cutter count in the route, 
 
 from __future__ import annotations
 
+import re
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationInfo, field_validator
+from pydantic_core import PydanticCustomError
 
 from tbmsim.actions import Plan, plan_from_json
 
@@ -21,21 +23,74 @@ MAX_TEXT = 2000
 MAX_PENETRATION = 1000.0
 MAX_THRUST = 1e6
 
-Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)]
-CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS)]
-ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
 
-
-def no_nul(value: str | None) -> str | None:
-    # PostgreSQL text cannot hold U+0000: storing or even comparing with it is a driver error
-    # (a 500) while SQLite takes it; refused on both so that they answer alike.
-    if value is not None and "\x00" in value:
-        raise ValueError("must not contain the NUL character (U+0000)")
+def json_number(value: object) -> object:
+    # The schema says number or integer; pydantic's lax mode would also take true/false and
+    # numeric strings ("5") as numbers. An integral float (6.0) stays: JSON Schema calls it an
+    # integer too, and pydantic takes it as one.
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise PydanticCustomError(
+            "number_type",
+            "Input should be a number, not {kind}",
+            {"kind": "a boolean" if isinstance(value, bool) else type(value).__name__},
+        )
     return value
 
 
-NoNul = AfterValidator(no_nul)
+Number = BeforeValidator(json_number)
+Life = Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False), Number]
+CutterIndex = Annotated[int, Field(ge=0, lt=MAX_CUTTERS), Number]
+ModelId = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[A-Za-z0-9._-]+$")]
+
+
+# What the service refuses in ids, names and free text, written as the patterns the schema
+# states, so that a client built from /openapi.json knows it and the validation is the schema's.
+# PostgreSQL text cannot hold U+0000 (storing or even comparing with it is a driver error, a
+# 500) while SQLite takes it: refused on both so that they answer alike. Other control
+# characters (line breaks, tabs) are stored as sent.
+NO_NUL = r"^[^\x00]*$"
+UUID_PATTERN = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"
+PATTERN_MESSAGES = {
+    NO_NUL: "must not contain the NUL character (U+0000)",
+    UUID_PATTERN: "must be a UUID such as c0273a0c-e7b8-4551-bfa5-bae9fa17d21f",
+}
+"""The sentence a 422 gives for each pattern (app.api.errors), instead of the regex."""
+
+NoNul = Field(pattern=NO_NUL)
 TbmId = Annotated[str, Field(min_length=1, max_length=128), NoNul]
+OperatorName = Annotated[str, Field(max_length=200), NoNul]
+RecommendationId = Annotated[
+    str,
+    Field(
+        pattern=UUID_PATTERN,
+        json_schema_extra={"format": "uuid"},
+        description="The recommendation_id POST /recommend answered with.",
+    ),
+]
+
+# RFC 3339 (the schema's `date-time`): a full date, a time to the second and a zone. Stricter
+# than pydantic's datetime, which also takes numbers as Unix times ("0.5") and dates alone.
+_RFC3339 = re.compile(
+    r"\d{4}-\d{2}-\d{2}[Tt]\d{2}:\d{2}:\d{2}(\.\d+)?([Zz]|[+-]\d{2}:\d{2})", re.ASCII
+)
+DATE_TIME_MESSAGE = "must be an RFC 3339 date-time with a time zone, e.g. 2026-12-12T10:00:00Z"
+
+
+def rfc3339(value: object) -> object:
+    if isinstance(value, datetime):
+        return value
+    if not isinstance(value, str) or _RFC3339.fullmatch(value) is None:
+        raise PydanticCustomError("datetime_format", DATE_TIME_MESSAGE)
+    text = value.upper().replace("Z", "+00:00")
+    try:
+        return datetime.fromisoformat(text)
+    except ValueError as err:  # a 30th of February, a leap second, an hour 24
+        raise PydanticCustomError(
+            "datetime_format", "{rule} ({reason})", {"rule": DATE_TIME_MESSAGE, "reason": str(err)}
+        ) from None
+
+
+DateTime = Annotated[datetime, BeforeValidator(rfc3339)]
 Decision = Literal["accepted", "rejected", "modified"]
 RecommendedSource = Literal["model", "baseline"]
 
@@ -66,7 +121,10 @@ class MoveSpec(_Body):
 class PlanSpec(_Body):
     """A plan: cutters to replace and cutters to move inward."""
 
-    replace: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    # uniqueItems: a cutter listed twice is refused (Plan.validate), and the schema says so.
+    replace: list[CutterIndex] = Field(
+        default_factory=list, max_length=MAX_CUTTERS, json_schema_extra={"uniqueItems": True}
+    )
     move: list[MoveSpec] = Field(default_factory=list, max_length=MAX_CUTTERS)
 
     def to_plan(self) -> Plan:
@@ -91,6 +149,7 @@ class RecommendRequest(_Body):
     blocky_broken: list[CutterIndex] = Field(
         default_factory=list,
         max_length=MAX_CUTTERS,
+        json_schema_extra={"uniqueItems": True},
         description="Cutters that blocky rock broke in the last stroke (bearing-failure term).",
     )
     tbm_id: TbmId | None = Field(
@@ -100,23 +159,18 @@ class RecommendRequest(_Body):
         "stored answer, a different body or a stroke below the machine's latest a 409. A new "
         "drive or a reset stroke counter starts under a new tbm_id.",
     )
-    stroke: int | None = Field(
-        None, ge=0, le=10**9, description="The machine's stroke counter; never goes back."
+    stroke: Annotated[int, Field(ge=0, le=10**9), Number] | None = Field(
+        None, description="The machine's stroke counter; never goes back."
     )
-    penetration: float | None = Field(
+    penetration: (
+        Annotated[float, Field(gt=0.0, le=MAX_PENETRATION, allow_inf_nan=False), Number] | None
+    ) = Field(
         None,
-        gt=0.0,
-        le=MAX_PENETRATION,
-        allow_inf_nan=False,
         description="Mean penetration (mm per cutterhead revolution) of the stroke just bored, "
         "the one whose wear cutter_life shows; read by `trainer calibrate`.",
     )
-    thrust: float | None = Field(
-        None,
-        ge=0.0,
-        le=MAX_THRUST,
-        allow_inf_nan=False,
-        description="Mean cutterhead thrust (kN) of that stroke, for the record.",
+    thrust: Annotated[float, Field(ge=0.0, le=MAX_THRUST, allow_inf_nan=False), Number] | None = (
+        Field(None, description="Mean cutterhead thrust (kN) of that stroke, for the record.")
     )
 
     @field_validator("blocky_broken")
@@ -127,7 +181,9 @@ class RecommendRequest(_Body):
 
 class EvaluateRequest(PlanSpec):
     cutter_life: list[Life] = Field(min_length=2, max_length=MAX_CUTTERS)
-    blocky_broken: list[CutterIndex] = Field(default_factory=list, max_length=MAX_CUTTERS)
+    blocky_broken: list[CutterIndex] = Field(
+        default_factory=list, max_length=MAX_CUTTERS, json_schema_extra={"uniqueItems": True}
+    )
     model: ModelId | None = Field(
         None, description="Model whose site settings score the plan; default: the active model."
     )
@@ -230,7 +286,30 @@ class Evaluation(PlanScore):
 
 
 class FeedbackCreate(_Body):
-    recommendation_id: Annotated[str, NoNul] = Field(min_length=1, max_length=64)
+    # The pairing of decision and performed, stated for clients (JSON Schema can say it);
+    # ``_performed_matches_decision`` enforces it.
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "anyOf": [
+                {
+                    "properties": {
+                        "decision": {"enum": ["accepted", "rejected"]},
+                        "performed": {"type": "null"},
+                    }
+                },
+                {
+                    "properties": {
+                        "decision": {"const": "modified"},
+                        "performed": {"type": "object"},
+                    },
+                    "required": ["performed"],
+                },
+            ]
+        },
+    )
+
+    recommendation_id: RecommendationId
     decision: Decision
     performed: PlanSpec | None = Field(
         None,
@@ -238,12 +317,10 @@ class FeedbackCreate(_Body):
         description="What was done instead; required when decision is 'modified', not allowed "
         "otherwise.",
     )
-    operator: Annotated[str | None, NoNul] = Field(None, max_length=200)
-    comment: Annotated[str | None, NoNul] = Field(None, max_length=MAX_TEXT)
-    corrects: int | None = Field(
+    operator: OperatorName | None = None
+    comment: str | None = Field(None, max_length=MAX_TEXT, pattern=NO_NUL)
+    corrects: Annotated[int, Field(ge=1, le=2**31 - 1), Number] | None = Field(
         None,
-        ge=1,
-        le=2**31 - 1,
         description="The id of the recommendation's current decision that this one corrects. "
         "A recommendation has one decision; a second without `corrects` is a 409. Both stay in "
         "the history; the correction is the current one.",

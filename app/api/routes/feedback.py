@@ -13,19 +13,20 @@ from fastapi import APIRouter, HTTPException, Query, status
 from fastapi.responses import StreamingResponse
 from sqlalchemy.exc import IntegrityError
 
-from app.api.deps import DatabaseDep, WriteAccess
+from app.api.deps import DatabaseDep, FeedbackAccess, ReadAccess
 from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.core.logging import note_model
 from app.db import crud
 from app.db.models import Feedback, Recommendation
 from app.db.session import Database
 from app.schemas import (
+    NO_NUL,
+    DateTime,
     Decision,
     DecisionConflict,
     FeedbackCreate,
     FeedbackPage,
     FeedbackRead,
-    NoNul,
     PlanSpec,
 )
 from tbmsim.actions import PlanError
@@ -67,7 +68,8 @@ def _decided(current: Feedback, rec: Recommendation, corrects: int | None) -> Co
 
 def _store_decision(database: Database, body: FeedbackCreate) -> FeedbackRead:
     with database.writing() as session:
-        rec = session.get(Recommendation, body.recommendation_id)
+        # Ids are stored as uuid4 strings in lower case; a UUID is the same in either case.
+        rec = session.get(Recommendation, body.recommendation_id.lower())
         if rec is None:
             raise HTTPException(
                 status.HTTP_404_NOT_FOUND,
@@ -113,9 +115,9 @@ def _store_decision(database: Database, body: FeedbackCreate) -> FeedbackRead:
     response_model=FeedbackRead,
     status_code=status.HTTP_201_CREATED,
     summary="Record what the operator did with a recommendation",
-    dependencies=[WriteAccess],
+    dependencies=[FeedbackAccess],
     responses={
-        **responses(401, 404),
+        **responses(404),
         **conflict_response(
             DecisionConflict,
             "The recommendation has a decision already (or a newer one than `corrects` "
@@ -131,7 +133,7 @@ def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead
         # read and our insert (SQLite's write lock serialises both), and the unique indexes
         # refused the second. Answer as if it had come first.
         with database.reading() as session:
-            rec = session.get(Recommendation, body.recommendation_id)
+            rec = session.get(Recommendation, body.recommendation_id.lower())
             current = None if rec is None else crud.current_decision(session, rec.id)
             if rec is None or current is None:
                 raise
@@ -139,10 +141,14 @@ def create_feedback(body: FeedbackCreate, database: DatabaseDep) -> FeedbackRead
 
 
 Since = Annotated[
-    datetime | None, Query(description="Only feedback created at or after this time (ISO 8601).")
+    DateTime | None,
+    Query(description="Only feedback created at or after this time (RFC 3339, with a zone)."),
 ]
-Until = Annotated[datetime | None, Query(description="Only feedback created before this time.")]
-ShortText = Annotated[str | None, Query(max_length=200), NoNul]
+Until = Annotated[
+    DateTime | None,
+    Query(description="Only feedback created before this time (RFC 3339, with a zone)."),
+]
+ShortText = Annotated[str | None, Query(max_length=200, pattern=NO_NUL)]
 
 
 def _filter(
@@ -154,11 +160,7 @@ def _filter(
     since: datetime | None,
     until: datetime | None,
 ) -> crud.FeedbackFilter:
-    for name, moment in (("since", since), ("until", until)):
-        if moment is not None and moment.tzinfo is None:
-            raise validation_error(
-                ("query", name), "give a time zone (e.g. 2026-12-12T10:00:00Z)", "naive_datetime"
-            )
+    # ``DateTime`` takes only RFC 3339 with a zone: no naive time reaches the query.
     return crud.FeedbackFilter(
         recommendation_id=recommendation_id,
         decision=decision,
@@ -170,7 +172,12 @@ def _filter(
     )
 
 
-@router.get("", response_model=FeedbackPage, summary="List feedback, oldest first, with filters")
+@router.get(
+    "",
+    response_model=FeedbackPage,
+    summary="List feedback, oldest first, with filters",
+    dependencies=[ReadAccess],
+)
 def list_feedback(
     database: DatabaseDep,
     recommendation_id: ShortText = None,
@@ -224,6 +231,7 @@ def _export_lines(
     "/export",
     summary="All matching feedback with its recommendation, for retraining",
     response_class=StreamingResponse,
+    dependencies=[ReadAccess],
     responses={
         200: {
             "description": "CSV (one row per feedback, lists as JSON) or JSON lines.",
