@@ -209,10 +209,45 @@ def test_a_recommendation_id_is_a_uuid(client):
         {"cutter_life": full_life(), "stroke": False},
         {"cutter_life": full_life(), "stroke": "12"},
         {"cutter_life": full_life(), "blocky_broken": [False]},
+        # Issue 15's numbers follow the same rule.
+        {"cutter_life": full_life(), "tbm_id": "N-1", "stroke": 1, "penetration": True},
+        {"cutter_life": full_life(), "tbm_id": "N-1", "stroke": 1, "penetration": "5"},
+        {"cutter_life": full_life(), "tbm_id": "N-1", "stroke": 1, "thrust": False},
+        {"cutter_life": full_life(), "tbm_id": "N-1", "stroke": 1, "thrust": "12000"},
     ],
 )
 def test_numbers_are_json_numbers(client, body):
-    assert client.post("/recommend", json=body).status_code == 422
+    reply = client.post("/recommend", json=body)
+    assert reply.status_code == 422
+    assert "Input should be a number" in reply.json()["message"]
+
+
+@pytest.mark.parametrize("corrects", [True, "1"])
+def test_corrects_is_a_json_number(client, corrects):
+    body = {"recommendation_id": UUID, "decision": "accepted", "corrects": corrects}
+    reply = client.post("/feedback", json=body)  # an unknown id, so a valid body is a 404
+    assert reply.status_code == 422 and reply.json()["message"].startswith("corrects: ")
+
+
+def test_the_409s_are_documented_with_their_bodies(client):
+    """Issue 15's conflicts are in the spec, and what the service answers fits it."""
+    spec = _spec(client)
+    for path, name in (("/recommend", "StrokeConflict"), ("/feedback", "DecisionConflict")):
+        conflict = spec["paths"][path]["post"]["responses"]["409"]
+        schema = conflict["content"]["application/json"]["schema"]
+        assert schema == {"$ref": f"#/components/schemas/{name}"}, path
+    body = {"cutter_life": full_life(), "tbm_id": "C-1", "stroke": 5}
+    first = client.post("/recommend", json=body)
+    assert first.status_code == 200
+    stroke_conflict = _body_schema(spec, "StrokeConflict")
+    for other in ({**body, "stroke": 4}, {**body, "blocky_broken": [1]}):
+        reply = client.post("/recommend", json=other)
+        assert reply.status_code == 409 and _valid(stroke_conflict, reply.json()), reply.text
+    decision = {"recommendation_id": first.json()["recommendation_id"], "decision": "rejected"}
+    assert client.post("/feedback", json=decision).status_code == 201
+    again = client.post("/feedback", json={**decision, "decision": "accepted"})
+    assert again.status_code == 409
+    assert _valid(_body_schema(spec, "DecisionConflict"), again.json()), again.text
 
 
 def test_an_integral_float_is_an_integer_as_in_json_schema(client):

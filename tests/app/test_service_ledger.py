@@ -104,7 +104,12 @@ def test_penetration_and_thrust_are_stored(ledger):
         ('"penetration": -1.5', "penetration", "greater than 0"),
         ('"penetration": 0', "penetration", "greater than 0"),
         ('"penetration": 5000', "penetration", "less than or equal to 1000"),
-        ('"penetration": "fast"', "penetration", "valid number"),
+        # JSON numbers only (issue 20): no text, no numeric string, no boolean.
+        ('"penetration": "fast"', "penetration", "Input should be a number, not str"),
+        ('"penetration": "5"', "penetration", "Input should be a number, not str"),
+        ('"penetration": true', "penetration", "Input should be a number, not a boolean"),
+        ('"thrust": "12000"', "thrust", "Input should be a number, not str"),
+        ('"thrust": false', "thrust", "Input should be a number, not a boolean"),
         ('"thrust": NaN', "thrust", "finite"),
         ('"thrust": -Infinity', "thrust", "finite"),
         ('"thrust": -10', "thrust", "greater than or equal to 0"),
