@@ -9,7 +9,7 @@ import json
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
-from app_support import SMALL_N
+from app_support import API_KEY, SMALL_N
 from sqlalchemy import func, select
 
 from app.db.models import Feedback, Recommendation
@@ -215,3 +215,32 @@ def test_concurrent_first_decisions_store_one(ledger):
     assert all(r.json()["current"] == won for r in replies if r.status_code == 409)
     with ledger.app.state.database.reading() as session:
         assert session.scalar(select(func.count(Feedback.id))) == 1
+
+
+def test_with_a_key_the_ledger_and_the_decisions_need_it(make_client, storage_url):
+    """A service run with TBM_API_KEY (issue 20) checks the key before the ledger: without it a
+    retry, another body and a stale stroke are all 401 and reveal nothing stored; with it the
+    ledger and the one-decision rule answer as on an open service."""
+    keyed = make_client(database_url=storage_url, api_key=API_KEY)
+    ok = {"X-API-Key": API_KEY}
+    first = keyed.post("/recommend", json=_body(3), headers=ok)
+    assert first.status_code == 200, first.text
+    rec = first.json()["recommendation_id"]
+    for body in (_body(3), _body(3, life=0.4), _body(2)):
+        reply = keyed.post("/recommend", json=body)
+        assert reply.status_code == 401 and rec not in reply.text
+    again = keyed.post("/recommend", json=_body(3), headers=ok)
+    assert again.headers["Idempotent-Replayed"] == "true" and again.json() == first.json()
+    assert keyed.post("/recommend", json=_body(3, life=0.4), headers=ok).status_code == 409
+    assert keyed.post("/recommend", json=_body(2), headers=ok).status_code == 409
+    decision = keyed.post("/feedback", json={"recommendation_id": rec, "decision": "accepted"},
+                          headers=ok)
+    assert decision.status_code == 201, decision.text
+    correction = {"recommendation_id": rec, "decision": "rejected",
+                  "corrects": decision.json()["id"]}
+    assert keyed.post("/feedback", json=correction).status_code == 401
+    assert keyed.post("/feedback", json={**correction, "corrects": None},
+                      headers=ok).status_code == 409
+    corrected = keyed.post("/feedback", json=correction, headers=ok)
+    assert corrected.status_code == 201 and corrected.json()["corrects"] == decision.json()["id"]
+    assert [r.id for r in _rows(keyed)] == [rec]

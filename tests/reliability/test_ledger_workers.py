@@ -2,7 +2,8 @@
 worker processes, on SQLite and PostgreSQL. Every client streams the same machines' strokes in
 order, so each key arrives 16 times from both workers at once; on every third stroke half the
 clients send another body. Per key exactly one row is stored, every 200 carries its id, and
-every 409 names it."""
+every 409 names it. The service runs with TBM_API_KEY, as a shared one does: every stroke
+carries the key, and a stroke without it is refused before the ledger and stores nothing."""
 
 from __future__ import annotations
 
@@ -12,13 +13,14 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
-from reliability_support import SMALL_ID, SMALL_N, start_server
+from reliability_support import API_KEY, SMALL_ID, SMALL_N, start_server
 from service_fixtures import free_port, stop, wait_ready
 from sqlalchemy import create_engine, text
 
 CLIENTS = 16
 MACHINES = 3
 STROKES = 12
+KEY = {"X-API-Key": API_KEY}
 
 
 def _body(machine: int, stroke: int, client: int) -> dict:
@@ -41,7 +43,8 @@ def test_two_workers_never_store_a_key_twice(rel_models, backend_url, tmp_path, 
     port = free_port()
     log = tmp_path / "server.log"
     server = start_server(
-        port, backend_url, rel_models, log, uvicorn_args=("--no-access-log", "--workers", "2")
+        port, backend_url, rel_models, log, uvicorn_args=("--no-access-log", "--workers", "2"),
+        TBM_API_KEY=API_KEY,
     )
     answers: list[tuple[int, int, int, int, str, bool]] = []
     try:
@@ -51,6 +54,10 @@ def test_two_workers_never_store_a_key_twice(rel_models, backend_url, tmp_path, 
         def stream(client: int) -> list[tuple[int, int, int, int, str, bool]]:
             seen = []
             with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0) as http:
+                # Without the key: refused, whichever worker answers, and nothing is stored.
+                refused = http.post("/recommend", json=_body(client % MACHINES, 0, client))
+                assert refused.status_code == 401, refused.text
+                http.headers.update(KEY)
                 for stroke in range(STROKES):
                     for machine in range(MACHINES):
                         reply = http.post("/recommend", json=_body(machine, stroke, client))

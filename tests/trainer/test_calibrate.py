@@ -214,8 +214,9 @@ def _idle_checkpoint(root: Path) -> Path:
 def test_a_machine_streaming_through_the_service_is_calibrated(tmp_path):
     """Issue 15's "done when": a machine whose cutters wear faster than the default site's
     streams 1000 strokes with its penetration and thrust through POST /recommend, follows and
-    accepts the advised plans, retries a stroke and sends a stale one and a changed one. The
-    history stays one row per stroke, and calibrate finds its cutter life."""
+    accepts the advised plans, retries a stroke and sends a stale one and a changed one, with
+    the key of a service run with TBM_API_KEY. The history stays one row per stroke, and
+    calibrate finds its cutter life."""
     from service_fixtures import app_clients
 
     from tbmsim.actions import plan_from_json
@@ -225,8 +226,14 @@ def test_a_machine_streaming_through_the_service_is_calibrated(tmp_path):
     env = CutterChangingEnv(SiteConfig(cutter_life=life_m))
     url = f"sqlite:///{tmp_path / 'service.sqlite'}"
     statuses: dict[str, list[int]] = {"retry": [], "stale": [], "changed": []}
+    key = "calibrate-key-1"
     with app_clients(_idle_checkpoint(tmp_path / "models"), url) as start:
-        client = start()
+        # Keyed, as a shared service runs (issue 20): the machine sends the key with every call.
+        client = start(api_key=key)
+        refused = client.post("/recommend", json={"cutter_life": [1.0] * env.n_cutters,
+                                                  "tbm_id": "FAST-1", "stroke": first})
+        assert refused.status_code == 401
+        client.headers["X-API-Key"] = key
         life, _ = env.reset(seed=11)
         info: dict = {}
         modified = 0
