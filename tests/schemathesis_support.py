@@ -1,8 +1,8 @@
 """What the schemathesis tests share (tests/app, tests/reliability): every check schemathesis
 has, and the configuration of ``schemathesis.toml`` at the repository root, the same file the
-command line reads there. Its only exceptions are rules the operations' 422 responses document
-because JSON Schema cannot state them (the file says which and why); no check is left out
-here."""
+command line reads there. Its only exceptions are rules the operations' 422 and 409 responses
+document because JSON Schema cannot state them (the file says which and why); no check is left
+out here."""
 
 from __future__ import annotations
 

@@ -5,8 +5,9 @@ refused, the key enforced where the spec declares it, and a correct ``Allow`` on
 
 The spec is read from the started app (``from_asgi`` runs its lifespan), so it holds the cutter
 counts of the loaded models (5 and 41 here). The only exceptions are those of
-``schemathesis.toml`` (plan rules that the 422 responses document). The command line with all
-phases against a real server is tests/reliability/test_stateful_schemathesis.py.
+``schemathesis.toml`` (plan rules that the 422 responses document, the 409s of issue 15). The
+command line with all phases against a real server is
+tests/reliability/test_stateful_schemathesis.py.
 """
 
 from __future__ import annotations

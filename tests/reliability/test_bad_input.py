@@ -228,7 +228,8 @@ def test_odd_but_valid_text_is_stored_exactly(seeded):
     before = snapshot(url)
     sent = []
     # One decision per recommendation (issue 15): each one corrects the one before.
-    current = client.get("/feedback", params={"recommendation_id": rec_id}).json()["items"][-1]
+    listed = client.get("/feedback", params={"recommendation_id": rec_id}, headers=KEY)
+    current = listed.json()["items"][-1]
     for i, text in enumerate(ODD_TEXT):
         operator = text[:200]
         body = {"recommendation_id": rec_id, "decision": "rejected", "operator": operator,
