@@ -15,11 +15,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
-from app.schemas import ErrorMessage
+from app.schemas import PATTERN_MESSAGES, ErrorMessage
 
+# 401 is not here: app.api.openapi declares it where a key is needed, and only when one is set.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    401: {"model": ErrorMessage, "description": "Missing or wrong X-API-Key (TBM_API_KEY set)."},
     404: {"model": ErrorMessage, "description": "Unknown model or recommendation."},
     503: {"model": ErrorMessage, "description": "No active model is loaded."},
 }
@@ -65,6 +66,10 @@ def _clean(errors: Sequence[Any]) -> list[dict[str, Any]]:
             where = f" at character {loc[1]}" if len(loc) > 1 else ""
             msg = f"malformed JSON{where}" + (f": {reason}" if reason else "")
             loc = ["body"]
+        elif error.get("type") == "string_pattern_mismatch":
+            # Say the rule in words rather than quoting the regex (the schema has it).
+            pattern = (error.get("ctx") or {}).get("pattern")
+            msg = PATTERN_MESSAGES.get(pattern, msg)
         cleaned.append({"loc": loc, "msg": msg, "type": str(error["type"])})
     return cleaned
 
@@ -90,6 +95,14 @@ async def on_http_error(request: Request, exc: Exception) -> Response:
             status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
             content={"detail": detail, "message": f"body: {message}"},
         )
+    if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+        # Starlette's Allow names the methods of the first route on the path only; /feedback
+        # has a GET route and a POST route. RFC 9110 wants every method the resource takes.
+        methods = allowed_methods(request)
+        if methods:
+            exc = StarletteHTTPException(
+                exc.status_code, exc.detail, headers={"Allow": ", ".join(methods)}
+            )
     return await http_exception_handler(request, exc)
 
 
@@ -98,6 +111,20 @@ async def on_conflict(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(
         status_code=status.HTTP_409_CONFLICT, content=exc.body.model_dump(mode="json")
     )
+
+
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods some route takes on this path, asked of the routes themselves (a route
+    matches a request fully only with a method it takes)."""
+    routes = request.app.router.routes
+    return [
+        method
+        for method in METHODS
+        if any(r.matches({**request.scope, "method": method})[0] == Match.FULL for r in routes)
+    ]
 
 
 def install(app: FastAPI) -> None:

@@ -12,7 +12,7 @@ from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import RecommendServicesDep, RegistryDep
+from app.api.deps import RecommendAccess, RecommendServicesDep, RegistryDep
 from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
@@ -207,6 +207,7 @@ async def _ledger(
     "/recommend",
     response_model=Recommendation,
     summary="The active (or named) model's plan for a cutterhead state, stored",
+    dependencies=[RecommendAccess],
     responses={
         **responses(404, 503),
         **conflict_response(
