@@ -47,6 +47,9 @@ def test_a_retry_with_the_same_body_gets_the_stored_answer(ledger):
     # The same answer, byte for byte as JSON: id, time, plans, scores.
     assert again.json() == first.json()
     assert [r.id for r in _rows(ledger, "L-1")] == [first.json()["recommendation_id"]]
+    # The header is part of the contract: the 200 of POST /recommend declares it.
+    ok = ledger.get("/openapi.json").json()["paths"]["/recommend"]["post"]["responses"]["200"]
+    assert ok["headers"]["Idempotent-Replayed"]["schema"] == {"type": "string", "enum": ["true"]}
 
 
 def test_a_different_body_for_a_stored_key_is_409_naming_the_stored_one(ledger):

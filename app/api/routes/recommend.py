@@ -209,6 +209,16 @@ async def _ledger(
     summary="The active (or named) model's plan for a cutterhead state, stored",
     dependencies=[RecommendAccess],
     responses={
+        200: {
+            "description": "The recommendation, stored; for a retry of a stored (tbm_id, "
+            "stroke) with the same body, the answer stored then (nothing new is stored).",
+            "headers": {
+                REPLAY_HEADER: {
+                    "description": "Present, 'true', when the answer is a retry's stored one.",
+                    "schema": {"type": "string", "enum": ["true"]},
+                }
+            },
+        },
         **responses(404, 503),
         **conflict_response(
             StrokeConflict,
