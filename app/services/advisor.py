@@ -183,14 +183,6 @@ class Advisor:
             return best_rule(config=config)
         return load_best_rule(self._rule_settings, config)
 
-    @property
-    def rule_name(self) -> str:
-        return self._rule.name
-
-    @property
-    def rule_uses_history(self) -> bool:
-        return self._rule.uses_history
-
     def rule_for(self, config: SiteConfig | None) -> Any:
         if config is None:
             return self._rule
@@ -276,7 +268,6 @@ class Advisor:
         else:
             observation = checkpoint.observe(life, previous_after)
         action = checkpoint.predict(observation)
-        q_value = checkpoint.q_value(observation, action)
         decoded = decode(action, checkpoint.n_cutters)
         warnings: list[str] = []
         outward = [m for m in decoded.moves if m.outward]
@@ -327,6 +318,10 @@ class Advisor:
                 q_value = values.model
             elif q is not None:
                 warnings.append("the critic's values are not finite numbers; left out")
+        if values is None:
+            # Asked only here: for a model with values, Q of the actor's raw output would be
+            # computed and then replaced.
+            q_value = checkpoint.q_value(observation, action)
         differ = scored.plan != baseline.plan
         # Which plan to advise where the two differ: the critic's values (the discounted
         # return of each plan, then the model's policy) where the model has them; else whole
