@@ -12,19 +12,13 @@ import numpy as np
 import pytest
 import yaml
 from app_support import DEFAULT_N, SMALL_N
+from recipe_support import TINY_RECIPE
 from service_fixtures import app_clients
 
 from tbmsim.checkpoint import load_checkpoint
 from tbmsim.config import SiteConfig, save_config
 from trainer.__main__ import main as trainer_main
 
-# The trainer's tiny recipe (tests/trainer/test_recipe.py), on a 5-cutter site with downtime.
-TINY_RECIPE = [
-    "rule_episodes=2", "critic_episodes=3", "futures=4", "rollout_horizon=10",
-    "critic_steps=30", "critic_hidden=8", "net_arch=[16]", "demo_episodes=2", "dagger_rounds=1",
-    "dagger_episodes=2", "grad_steps=20", "value_episodes=2", "value_steps=60",
-    "validation_episodes=2", "margins=[0.0]", "value_margins=[0.0, 1.0e9]",
-]
 SITE = SiteConfig(
     cutterhead_diameter=1.0, strokes_per_episode=40, entry_minutes=25.0,
     cutter_change_minutes=75.0, cutter_price=1000.0,

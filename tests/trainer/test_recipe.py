@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from recipe_support import TINY_RECIPE
 
 from tbmsim.actions import Plan, encode, encode_targets
 from tbmsim.checkpoint import load_checkpoint
@@ -27,23 +28,16 @@ from trainer.recipe.critic import (
 from trainer.recipe.preset import RecipePreset
 from trainer.recipe.run import StageClock
 
-TINY = [
-    "rule_episodes=2", "critic_episodes=3", "futures=4", "rollout_horizon=10",
-    "critic_steps=30", "critic_hidden=8", "net_arch=[16]", "demo_episodes=2", "dagger_rounds=1",
-    "dagger_episodes=2", "grad_steps=20", "value_episodes=2", "value_steps=60",
-    "validation_episodes=2", "margins=[0.0]", "value_margins=[0.0, 1.0e9]",
-]
-
 
 def _tiny_args(site_file: str, out, model_id: str, *extra: str) -> list[str]:
-    sets = [arg for pair in (("--set", s) for s in TINY) for arg in pair]
+    sets = [arg for pair in (("--set", s) for s in TINY_RECIPE) for arg in pair]
     return ["train", "--site", site_file, *sets, "--test-episodes", "3", "--out", str(out),
             "--model-id", model_id, "--quiet", *extra]
 
 
 @pytest.fixture(scope="module")
 def tiny_preset() -> RecipePreset:
-    return apply_overrides(load_preset("critic-plan")[1], TINY)
+    return apply_overrides(load_preset("critic-plan")[1], TINY_RECIPE)
 
 
 @pytest.fixture(scope="module")

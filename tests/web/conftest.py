@@ -48,3 +48,16 @@ def chromium():
             yield browser
         finally:
             browser.close()
+
+
+@pytest.fixture
+def page(chromium, live):
+    """A fresh browser tab on the module's ``live`` server; the test fails on any page error."""
+    context = chromium.new_context(viewport={"width": 1280, "height": 900})
+    page = context.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda err: errors.append(str(err)))
+    page.set_default_timeout(15_000)
+    yield page
+    context.close()
+    assert errors == [], errors

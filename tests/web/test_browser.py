@@ -28,18 +28,6 @@ def live(chromium, web_models: Path, tmp_path_factory: pytest.TempPathFactory):
         yield base, database
 
 
-@pytest.fixture
-def page(chromium, live):
-    context = chromium.new_context(viewport={"width": 1280, "height": 900})
-    page = context.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda err: errors.append(str(err)))
-    page.set_default_timeout(15_000)
-    yield page
-    context.close()
-    assert errors == [], errors
-
-
 def _open(page, base: str, key: str | None = API_KEY) -> None:
     """Open the advisor; with ``key``, as a tab that was given the key before (the prompt
     itself is tested in test_the_key_is_asked_once_and_kept_for_the_tab)."""

@@ -22,18 +22,6 @@ def live(chromium, tmp_path_factory: pytest.TempPathFactory):
         yield base
 
 
-@pytest.fixture
-def page(chromium, live):
-    context = chromium.new_context(viewport={"width": 1280, "height": 900})
-    page = context.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda err: errors.append(str(err)))
-    page.set_default_timeout(15_000)
-    yield page
-    context.close()
-    assert errors == [], errors
-
-
 def test_the_tbm_id_picks_its_model_and_any_head_is_drawn(page, live: str):
     page.goto(f"{live}/")
     page.wait_for_selector("body[data-ready='true']")
