@@ -45,8 +45,7 @@ from typing import Any
 import numpy as np
 import yaml
 from scipy.stats import chi2
-from sqlalchemy import JSON, Float, Integer, String, column, select, table
-from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy import select
 
 from tbmsim.actions import Plan, PlanError, apply_plan, plan_from_json
 from tbmsim.config import SiteConfig
@@ -57,7 +56,7 @@ from tbmsim.geology import (
     penetration_rate,
     thrust_force,
 )
-from trainer.retrain import open_service_database
+from trainer.retrain import FEEDBACK, RECOMMENDATIONS, read_service_database
 from trainer.training import TrainerError
 
 __all__ = [
@@ -84,26 +83,6 @@ BREAK_MARGIN = 1.25
 GROUND_EPISODES = 200
 GROUND_SEED = 15_000_000
 Z95 = 1.959963984540054
-
-_RECOMMENDATIONS = table(
-    "recommendations",
-    column("id", String),
-    column("tbm_id", String),
-    column("stroke", Integer),
-    column("cutter_life", JSON),
-    column("blocky_broken", JSON),
-    column("replace", JSON),
-    column("move", JSON),
-    column("penetration", Float),
-    column("thrust", Float),
-)
-_FEEDBACK = table(
-    "feedback",
-    column("id", Integer),
-    column("recommendation_id", String),
-    column("decision", String),
-    column("performed", JSON),
-)
 
 
 class CalibrationError(TrainerError):
@@ -169,8 +148,7 @@ def _recommended_plan(row: Any) -> Plan:
 
 def read_stream(url: str, tbm_id: str) -> list[StreamStroke]:
     """The machine's stored strokes, in stroke order, each with what was done at it."""
-    engine = open_service_database(url)
-    r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
+    r, f = RECOMMENDATIONS.c, FEEDBACK.c
     strokes = (
         select(r.id, r.stroke, r.cutter_life, r.blocky_broken, r.replace, r.move, r.penetration,
                r.thrust)
@@ -179,20 +157,16 @@ def read_stream(url: str, tbm_id: str) -> list[StreamStroke]:
     )
     decisions = (
         select(f.recommendation_id, f.decision, f.performed)
-        .join_from(_FEEDBACK, _RECOMMENDATIONS, f.recommendation_id == r.id)
+        .join_from(FEEDBACK, RECOMMENDATIONS, f.recommendation_id == r.id)
         .where(r.tbm_id == tbm_id)
         .order_by(f.id)
     )
-    try:
-        with engine.connect() as conn:
-            rows = conn.execute(strokes).all()
-            # Oldest first: the last one per recommendation is the decision in force.
-            current = {d.recommendation_id: d for d in conn.execute(decisions)}
-    except SQLAlchemyError as err:
-        first = str(err).splitlines()[0]
-        raise CalibrationError(f"--feedback: cannot read the strokes: {first}") from None
-    finally:
-        engine.dispose()
+    def read(conn):
+        # Oldest first: the last one per recommendation is the decision in force.
+        rows = conn.execute(strokes).all()
+        return rows, {d.recommendation_id: d for d in conn.execute(decisions)}
+
+    rows, current = read_service_database(url, read, "the strokes", CalibrationError)
     out = []
     for row in rows:
         decision = current.get(row.id)

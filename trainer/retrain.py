@@ -27,15 +27,15 @@ from __future__ import annotations
 import json
 import re
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import JSON, DateTime, Float, Integer, String, column, create_engine, select, table
-from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.engine import Connection, Engine, make_url
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
 from tbmsim.actions import PlanError, apply_plan, encode, plan_from_json
@@ -112,9 +112,12 @@ class FeedbackTransition:
     """The next state is the machine's next stored stroke (else one simulated stroke)."""
 
 
-# The service's two tables, as far as the export reads them: a Core description of the
-# columns (their names are the service's contract, app/db/models.py), not the service's ORM.
-_RECOMMENDATIONS = table(
+T = TypeVar("T")
+
+# The service's two tables, as far as the export and `trainer calibrate` read them: a Core
+# description of the columns (their names are the service's contract, app/db/models.py), not
+# the service's ORM.
+RECOMMENDATIONS = table(
     "recommendations",
     column("id", String),
     column("created_at", DateTime),
@@ -130,8 +133,10 @@ _RECOMMENDATIONS = table(
     column("do_nothing_reward", Float),
     column("q_value", Float),
     column("baseline", JSON),
+    column("penetration", Float),
+    column("thrust", Float),
 )
-_FEEDBACK = table(
+FEEDBACK = table(
     "feedback",
     column("id", Integer),
     column("recommendation_id", String),
@@ -172,10 +177,28 @@ def open_service_database(url: str) -> Engine:
         raise TrainerError(f"--feedback: cannot use {parsed.drivername}: {err}") from None
 
 
+def read_service_database(
+    url: str,
+    read: Callable[[Connection], T],
+    what: str,
+    error: type[TrainerError] = TrainerError,
+) -> T:
+    """``read`` on a connection to the service's database; a database error is ``error``
+    in one line, "--feedback: cannot read WHAT: ..."."""
+    engine = open_service_database(url)
+    try:
+        with engine.connect() as conn:
+            return read(conn)
+    except SQLAlchemyError as err:
+        first = str(err).splitlines()[0]
+        raise error(f"--feedback: cannot read {what}: {first}") from None
+    finally:
+        engine.dispose()
+
+
 def _database_rows(url: str) -> list[dict[str, Any]]:
     """The export rows of the service's database, oldest feedback first."""
-    engine = open_service_database(url)
-    r, f = _RECOMMENDATIONS.c, _FEEDBACK.c
+    r, f = RECOMMENDATIONS.c, FEEDBACK.c
     query = (
         select(
             f.id, f.created_at, f.decision, f.operator, f.comment, f.performed, f.corrects,
@@ -183,17 +206,11 @@ def _database_rows(url: str) -> list[dict[str, Any]]:
             r.model_id, r.algorithm, r.cutter_life, r.blocky_broken, r.replace, r.move,
             r.estimated_reward, r.do_nothing_reward, r.q_value, r.baseline,
         )
-        .join_from(_FEEDBACK, _RECOMMENDATIONS, f.recommendation_id == r.id)
+        .join_from(FEEDBACK, RECOMMENDATIONS, f.recommendation_id == r.id)
         .order_by(f.id)
     )
-    try:
-        with engine.connect() as conn:
-            rows = conn.execute(query).mappings().all()
-    except SQLAlchemyError as err:
-        first = str(err).splitlines()[0]
-        raise TrainerError(f"--feedback: cannot read feedback: {first}") from None
-    finally:
-        engine.dispose()
+    rows = read_service_database(url, lambda conn: conn.execute(query).mappings().all(),
+                                 "feedback")
     out = []
     for row in rows:
         performed = row["performed"] if isinstance(row["performed"], dict) else None
@@ -261,19 +278,15 @@ def _database_lives(url: str, tbm_ids: set[str]) -> dict[StrokeKey, list[float]]
     """The lives every stored stroke of these machines reported (feedback or not)."""
     if not tbm_ids:
         return {}
-    engine = open_service_database(url)
-    r = _RECOMMENDATIONS.c
+    r = RECOMMENDATIONS.c
     query = select(r.tbm_id, r.stroke, r.cutter_life).where(
         r.tbm_id.in_(sorted(tbm_ids)), r.stroke.is_not(None)
     )
-    try:
-        with engine.connect() as conn:
-            return {(t, int(k)): life for t, k, life in conn.execute(query)}
-    except SQLAlchemyError as err:
-        first = str(err).splitlines()[0]
-        raise TrainerError(f"--feedback: cannot read the strokes: {first}") from None
-    finally:
-        engine.dispose()
+    return read_service_database(
+        url,
+        lambda conn: {(t, int(k)): life for t, k, life in conn.execute(query)},
+        "the strokes",
+    )
 
 
 def stroke_lives(source: str, rows: list[dict[str, Any]]) -> dict[StrokeKey, list[float]]:
