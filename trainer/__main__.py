@@ -115,23 +115,38 @@ def build_parser() -> argparse.ArgumentParser:
     optimize.add_argument("--top", type=positive_int, default=10, help="trials in --report")
     optimize.add_argument("--quiet", action="store_true", help="no per-trial lines")
 
-    retrain = sub.add_parser("retrain", help="continue an off-policy agent with operator feedback")
+    retrain = sub.add_parser(
+        "retrain", help="continue a model on its (calibrated) site with operator feedback"
+    )
     retrain.add_argument("model", help="checkpoint folder, or a model id under models/")
     retrain.add_argument("--feedback", required=True, metavar="EXPORT_OR_DB_URL",
                          help="a JSONL file of the service's GET /feedback/export, or the "
                          "service's database URL (SQLAlchemy)")
     retrain.add_argument("--site", help="site YAML to continue on (e.g. trainer calibrate's; "
                          "default: the model's own); the cutter count must be the model's")
-    retrain.add_argument("--timesteps", type=positive_int, default=10_000,
-                         help="simulation steps after the feedback is loaded (default 10000)")
-    retrain.add_argument("--eval-every", type=positive_int, help="validate every N env steps")
-    retrain.add_argument("--eval-episodes", type=positive_int, help="validation episodes")
+    retrain.add_argument("--set", dest="overrides", action="append", default=[],
+                         metavar="KEY=VALUE",
+                         help="override a field of the parent's recipe or preset (repeatable)")
+    retrain.add_argument("--max-minutes", type=positive_float,
+                         help="bound the training's wall time (the best so far is kept; the "
+                         "held-out comparisons are never cut short)")
+    retrain.add_argument("--timesteps", type=positive_int,
+                         help="SB3 models: simulation steps after the feedback is loaded "
+                         "(default 10000)")
+    retrain.add_argument("--eval-every", type=positive_int,
+                         help="SB3 models: validate every N env steps")
+    retrain.add_argument("--eval-episodes", type=positive_int,
+                         help="SB3 models: validation episodes")
     retrain.add_argument("--seed", type=non_negative_int, default=0,
                          help="seed of the training and of the feedback next-stroke geology")
     retrain.add_argument("--only-model", action="store_true",
                          help="use only feedback on this model's own recommendations")
-    retrain.add_argument("--test-episodes", type=non_negative_int, default=20,
-                         help="held-out episodes compared with the rules at the end (0: skip)")
+    retrain.add_argument("--test-episodes", type=non_negative_int, default=None,
+                         help="held-out episodes compared with the rules and the parent at the "
+                         "end (0: skip; default 100 for a recipe model, 20 for SB3 models)")
+    retrain.add_argument("--promote", action="store_true",
+                         help="make the new model OUT/DEFAULT if its paired 95%% interval "
+                         "against the parent is not below 0")
     retrain.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
                          help="parent folder of the new run folder (default models/)")
     retrain.add_argument("--model-id", help="new model id (default PARENT-rN)")
@@ -381,9 +396,18 @@ def _run_optimize(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
-    from trainer.retrain import RetrainRequest, retrain
+    from trainer.retrain import RetrainRequest, promote, retrain, versus_parent_figures
+    from trainer.training import TrainerError
 
     parent = resolve_model(args.model)
+    test_episodes = args.test_episodes
+    if test_episodes is None:
+        test_episodes = 100 if parent.manifest.recipe is not None else 20
+    if args.promote and test_episodes < 2:
+        raise TrainerError(
+            "--promote: needs the paired comparison with the parent, so --test-episodes must "
+            "be at least 2"
+        )
     request = RetrainRequest(
         parent=parent,
         feedback=args.feedback,
@@ -393,16 +417,28 @@ def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
         seed=args.seed,
         only_model=args.only_model,
         site=_load_site(args.site) if args.site else None,
+        site_file=args.site,
         out_dir=args.out,
         model_id=args.model_id,
         quiet=args.quiet,
-        test_episodes=args.test_episodes,
+        test_episodes=test_episodes,
+        max_minutes=args.max_minutes,
+        overrides=list(args.overrides),
         command=_command_line(argv),
     )
     checkpoint = retrain(request)
-    print(f"used {checkpoint.manifest.feedback_rows} feedback rows; parent "
+    retrained = checkpoint.manifest.retrain
+    print(f"used {checkpoint.manifest.feedback_rows} feedback rows "
+          f"({retrained.measured_next_states} with the measured next stroke, "
+          f"{len(retrained.demonstration_ids)} as demonstrations); parent "
           f"{checkpoint.manifest.parent_model_id}")
     _print_summary(checkpoint)
+    versus = retrained.versus_parent
+    if versus is not None:
+        print(f"model - parent: {versus_parent_figures(versus)}")
+    if args.promote:
+        _, line = promote(checkpoint, args.out)
+        print(line)
     return 0
 
 

@@ -39,6 +39,7 @@ __all__ = [
     "build_agent",
     "git_commit",
     "library_versions",
+    "load_policy_weights",
     "policy_weights",
     "rebuild_sb3_model",
     "save_checkpoint",
@@ -182,6 +183,13 @@ def rebuild_sb3_model(
             f"algorithm {checkpoint.algorithm}"
         )
     model = build_agent(preset, env, seed, **algorithm_overrides)
+    load_policy_weights(model, checkpoint)
+    return model
+
+
+def load_policy_weights(model: BaseAlgorithm, checkpoint: Checkpoint) -> None:
+    """The checkpoint's weights into ``model``'s policy, strictly; target networks the
+    checkpoint does not store start as copies of the online ones (as SB3 initialises them)."""
     state = dict(checkpoint.weights)
     for key in model.policy.state_dict():
         if key.startswith(TARGET_PREFIXES) and key not in state:
@@ -195,4 +203,3 @@ def rebuild_sb3_model(
             f"{checkpoint.path / checkpoint.manifest.weights_file}: weights do not fit the "
             f"preset's network: {str(err).splitlines()[0]}"
         ) from None
-    return model

@@ -1,4 +1,18 @@
-"""``trainer retrain``: operator feedback into the replay buffer, then more training.
+"""``trainer retrain``: a model continued on its site (or a calibrated one) with the site's
+operator feedback, then compared with its parent.
+
+How it continues depends on what made the model:
+
+- a site-recipe model (the shipped ones; its manifest has ``recipe``) runs the recipe's stages
+  again from the parent's weights, with the operators' performed plans as demonstrations where
+  they score at least the rule's plan, and every feedback stroke in the TD3 critic's data
+  (:mod:`trainer.recipe.continuation`);
+- a Stable-Baselines3 off-policy model (TD3, DDPG, SAC) gets the feedback strokes in its replay
+  buffer, then more training steps of its own preset.
+
+Either way the new model is evaluated paired against the parent on held-out seeds of the site
+(``versus_parent`` in its manifest's ``retrain``), and ``--promote`` makes it ``models/DEFAULT``
+only when that paired 95% interval is not below 0.
 
 The feedback comes in the service's export format (:data:`tbmsim.feedback.EXPORT_COLUMNS`):
 the JSON lines of ``GET /feedback/export?format=jsonl`` saved to a file, or the same rows read
@@ -19,12 +33,14 @@ accepted or modified recommendation is one transition:
 
 Only the decision in force on a recommendation counts: a row that a later correction supersedes
 (its ``corrects``) is skipped. Rejected rows say nothing about what was done and are not used.
-Only off-policy agents (TD3, DDPG, SAC) have a replay buffer; PPO and A2C are refused.
+PPO and A2C have no replay buffer and no recipe to continue: they are refused.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 import re
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -38,16 +54,26 @@ from sqlalchemy import JSON, DateTime, Float, Integer, String, column, create_en
 from sqlalchemy.engine import Connection, Engine, make_url
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
 
-from tbmsim.actions import PlanError, apply_plan, encode, plan_from_json
-from tbmsim.checkpoint import MODEL_ID_PATTERN, Checkpoint, load_checkpoint
+from tbmsim.actions import Plan, PlanError, apply_plan, encode, plan_from_json
+from tbmsim.checkpoint import (
+    MODEL_ID_PATTERN,
+    Checkpoint,
+    PairedDifference,
+    ParentComparison,
+    RetrainSummary,
+    load_checkpoint,
+    write_manifest,
+)
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
+from tbmsim.evaluation import TEST_SEED_BASE
+from tbmsim.evaluation import evaluate as evaluate_policy
 from tbmsim.feedback import EXPORT_COLUMNS, OPTIONAL_COLUMNS
 from tbmsim.geology import generate_geology
 from tbmsim.reward import bearing_failure, reward
 from trainer.agents import rebuild_sb3_model
-from trainer.evaluate import evaluate_checkpoint, store_evaluation
-from trainer.presets import OFF_POLICY, build_preset
+from trainer.evaluate import CheckpointPolicy, evaluate_checkpoint, store_evaluation
+from trainer.presets import OFF_POLICY, apply_overrides, build_preset
 from trainer.training import (
     TrainerError,
     TrainRequest,
@@ -59,9 +85,12 @@ from trainer.training import (
 __all__ = [
     "FeedbackTransition",
     "RetrainRequest",
+    "compare_with_parent",
     "feedback_rows",
     "load_feedback_transitions",
+    "promote",
     "retrain",
+    "versus_parent_figures",
     "transitions_from_rows",
 ]
 
@@ -74,8 +103,9 @@ class RetrainRequest:
     """The model to continue."""
     feedback: str
     """A JSONL file of ``GET /feedback/export``, or the service's database URL (SQLAlchemy)."""
-    timesteps: int = 10_000
-    """Simulation steps after the feedback is in the replay buffer."""
+    timesteps: int | None = None
+    """SB3 models: simulation steps after the feedback is in the replay buffer (default
+    10,000); a recipe model sizes its stages by its recipe instead."""
     eval_every: int | None = None
     """Validate every this many steps (default: the parent preset's)."""
     eval_episodes: int | None = None
@@ -94,9 +124,16 @@ class RetrainRequest:
     quiet: bool = False
     """No progress bar or log lines."""
     test_episodes: int = 0
-    """Held-out episodes for the final comparison with the rules."""
+    """Held-out episodes for the final comparisons, with the rules and with the parent."""
     command: list[str] = field(default_factory=list)
     """The exact command line."""
+    site_file: str | None = None
+    """The ``--site`` file, named in the new model's manifest."""
+    max_minutes: float | None = None
+    """Wall-time bound of the training (the recipe's stages, or the SB3 steps); the held-out
+    comparisons are never cut short."""
+    overrides: list[str] = field(default_factory=list)
+    """``--set KEY=VALUE`` on the parent's recipe or preset."""
 
 
 @dataclass
@@ -110,6 +147,12 @@ class FeedbackTransition:
     next_observation: np.ndarray
     measured_next: bool = False
     """The next state is the machine's next stored stroke (else one simulated stroke)."""
+    life: np.ndarray | None = None
+    """The cutter lives the recommendation was made for."""
+    plan: Plan | None = None
+    """The plan performed."""
+    next_life: np.ndarray | None = None
+    """The cutter lives of the next state."""
 
 
 T = TypeVar("T")
@@ -430,6 +473,9 @@ def transitions_from_rows(
                 reward=float(r),
                 next_observation=checkpoint.observe(next_life, outcome.state),
                 measured_next=measured,
+                life=life,
+                plan=plan,
+                next_life=next_life,
             )
         )
     return transitions, skipped
@@ -459,17 +505,27 @@ def _next_model_id(parent: Checkpoint, out_dir: Path) -> str:
 
 
 def retrain(request: RetrainRequest) -> Checkpoint:
+    """Continue the parent on the site with the feedback; the new model, evaluated against the
+    rules and the parent when ``test_episodes`` > 0."""
     parent = request.parent
-    if parent.algorithm not in OFF_POLICY:
+    recipe_made = parent.manifest.recipe is not None
+    if not recipe_made and parent.algorithm not in OFF_POLICY:
         raise TrainerError(
             f"retrain: {parent.model_id} is {parent.algorithm}, an on-policy algorithm without a "
-            "replay buffer; retrain needs TD3, DDPG or SAC"
+            "replay buffer; retrain needs a site-recipe model or TD3, DDPG or SAC"
         )
     site = request.site or parent.site_config
     if site.n_cutters != parent.n_cutters:
         raise TrainerError(
             f"--site: the site has {site.n_cutters} cutters, model {parent.model_id} "
             f"{parent.n_cutters}; retrain keeps the model's cutterhead"
+        )
+    model_id = request.model_id or _next_model_id(parent, request.out_dir)
+    if not re.fullmatch(MODEL_ID_PATTERN, model_id):
+        raise TrainerError(f"--model-id {model_id!r}: must match {MODEL_ID_PATTERN}")
+    if (request.out_dir / model_id).exists():
+        raise TrainerError(
+            f"--out: {request.out_dir / model_id} already exists; pick another --model-id or --out"
         )
     transitions, skipped = load_feedback_transitions(
         parent, request.feedback, seed=request.seed, only_model=request.only_model, site=site
@@ -480,15 +536,184 @@ def retrain(request: RetrainRequest) -> Checkpoint:
             f"--feedback: no usable feedback (accepted or modified with a valid plan) in "
             f"{_source_label(request.feedback)} ({reasons})"
         )
-    overrides: dict[str, Any] = {"timesteps": request.timesteps, "learning_starts": 0}
+    summary = RetrainSummary(
+        parent_model_id=parent.model_id,
+        feedback_source=_source_label(request.feedback),
+        feedback_ids=[t.feedback_id for t in transitions],
+        measured_next_states=sum(t.measured_next for t in transitions),
+        site_file=request.site_file,
+        site_sha256=site_digest(site),
+    )
+    if recipe_made:
+        checkpoint = _continue_recipe(request, site, model_id, transitions, summary)
+    else:
+        checkpoint = _continue_replay(request, site, model_id, transitions, summary)
+    _write_feedback_file(checkpoint.path, request.feedback, transitions, skipped)
+    if request.test_episodes > 0:
+        versus = compare_with_parent(checkpoint, parent, site, request.test_episodes)
+        manifest = checkpoint.manifest
+        retrained = manifest.retrain.model_copy(update={"versus_parent": versus})
+        write_manifest(checkpoint.path, manifest.model_copy(update={"retrain": retrained}))
+        checkpoint = load_checkpoint(checkpoint.path)
+    return checkpoint
+
+
+def site_digest(site: SiteConfig) -> str:
+    """SHA-256 of the site's canonical JSON: two manifests name the same site when equal."""
+    canonical = json.dumps(site.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
+
+
+def compare_with_parent(
+    checkpoint: Checkpoint,
+    parent: Checkpoint,
+    site: SiteConfig,
+    episodes: int,
+    seed: int = TEST_SEED_BASE,
+) -> ParentComparison:
+    """The new model and its parent, as each is served, on the same held-out episodes of
+    ``site``, paired."""
+    mine = evaluate_policy(
+        CheckpointPolicy(checkpoint), site, episodes=episodes, seed=seed, name=checkpoint.model_id
+    )
+    theirs = evaluate_policy(
+        CheckpointPolicy(parent), site, episodes=episodes, seed=seed, name=parent.model_id
+    )
+    return ParentComparison(
+        parent_model_id=parent.model_id,
+        seed=seed,
+        episodes=episodes,
+        model_mean_reward=mine.reward.mean,
+        parent_mean_reward=theirs.reward.mean,
+        paired_difference=PairedDifference.between(mine, theirs),
+    )
+
+
+def promote(checkpoint: Checkpoint, models_dir: Path) -> tuple[bool, str]:
+    """Make ``checkpoint`` the default of ``models_dir`` (its ``DEFAULT`` file) when its paired
+    comparison with the parent is not worse; returns whether it did and one line saying why."""
+    retrained = checkpoint.manifest.retrain
+    versus = None if retrained is None else retrained.versus_parent
+    if versus is None:
+        return False, (
+            f"not promoted: {checkpoint.model_id} has no comparison with its parent "
+            "(--test-episodes 0)"
+        )
+    figures = versus_parent_figures(versus)
+    if not versus.not_worse:
+        return False, (
+            f"not promoted: {checkpoint.model_id} is {figures}; the 95% interval reaches below 0, "
+            f"so {models_dir / 'DEFAULT'} is unchanged"
+        )
+    default_file = models_dir / "DEFAULT"
+    staged = default_file.with_name("DEFAULT.tmp")
+    staged.write_text(checkpoint.model_id + "\n", encoding="utf-8")
+    os.replace(staged, default_file)
+    return True, f"promoted: {default_file} is now {checkpoint.model_id} ({figures})"
+
+
+def versus_parent_figures(versus: ParentComparison) -> str:
+    """The paired comparison with the parent in words: mean [95% interval] and where from."""
+    paired = versus.paired_difference
+    return (
+        f"{paired.mean:+.3f} [{_bound(paired.ci95_low)}, {_bound(paired.ci95_high)}] per episode "
+        f"against {versus.parent_model_id} ({versus.model_mean_reward:.2f} vs "
+        f"{versus.parent_mean_reward:.2f}) over {versus.episodes} held-out episodes"
+    )
+
+
+def _bound(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:+.3f}"
+
+
+def _operator_strokes(transitions: list[FeedbackTransition]):
+    from trainer.recipe.continuation import OperatorStrokes
+
+    return OperatorStrokes(
+        feedback_ids=[t.feedback_id for t in transitions],
+        lives=np.stack([t.life for t in transitions]),
+        plans=[t.plan for t in transitions],
+        rewards=np.array([t.reward for t in transitions]),
+        next_lives=np.stack([t.next_life for t in transitions]),
+    )
+
+
+def _continue_recipe(
+    request: RetrainRequest,
+    site: SiteConfig,
+    model_id: str,
+    transitions: list[FeedbackTransition],
+    summary: RetrainSummary,
+) -> Checkpoint:
+    """The parent's own recipe again on ``site``, started from its weights."""
+    from trainer.recipe.preset import RecipePreset
+    from trainer.recipe.run import RecipeRequest, run_recipe
+
+    parent = request.parent
+    preset = RecipePreset.model_validate(parent.manifest.recipe)
+    if request.overrides:
+        preset = apply_overrides(preset, request.overrides)
+    sb3_options = (request.timesteps, request.eval_every, request.eval_episodes)
+    if any(option is not None for option in sb3_options):
+        raise TrainerError(
+            "--timesteps, --eval-every and --eval-episodes apply to Stable-Baselines3 models; "
+            f"{parent.model_id} is a site-recipe model (size its stages with --set, see "
+            "trainer/recipe/preset.py)"
+        )
+    recipe_request = RecipeRequest(
+        preset=preset,
+        preset_name=parent.manifest.preset_name,
+        site=site,
+        out_dir=request.out_dir,
+        model_id=model_id,
+        seeds=[request.seed],
+        command=request.command,
+        quiet=request.quiet,
+        max_minutes=request.max_minutes,
+        test_episodes=request.test_episodes,
+        parent=parent,
+        operators=_operator_strokes(transitions),
+        extra_manifest={},
+    )
+    checkpoint = run_recipe(recipe_request)
+    scored = checkpoint.path / "stages" / "operators.json"
+    kept = [row["feedback_id"] for row in json.loads(scored.read_text()) if row["kept"]]
+    manifest = checkpoint.manifest.model_copy(
+        update={
+            "parent_model_id": parent.model_id,
+            "feedback_rows": len(transitions),
+            "retrain": summary.model_copy(update={"demonstration_ids": kept}),
+        }
+    )
+    write_manifest(checkpoint.path, manifest)
+    return load_checkpoint(checkpoint.path)
+
+
+def _continue_replay(
+    request: RetrainRequest,
+    site: SiteConfig,
+    model_id: str,
+    transitions: list[FeedbackTransition],
+    summary: RetrainSummary,
+) -> Checkpoint:
+    """The feedback strokes in an SB3 off-policy agent's replay buffer, then its own preset's
+    training steps on ``site``."""
+    parent = request.parent
+    if not parent.observer.plain:
+        raise TrainerError(
+            f"retrain: {parent.model_id} observes {', '.join(parent.manifest.observation_features)}"
+            " but was not made by the site recipe; retrain continues recipe models and SB3 models "
+            "that observe the cutter lives"
+        )
+    timesteps = 10_000 if request.timesteps is None else request.timesteps
+    overrides: dict[str, Any] = {"timesteps": timesteps, "learning_starts": 0}
     if request.eval_every is not None:
         overrides["eval_every"] = request.eval_every
     if request.eval_episodes is not None:
         overrides["eval_episodes"] = request.eval_episodes
     preset = build_preset({**parent.manifest.preset, **overrides}, what="retrain preset")
-    model_id = request.model_id or _next_model_id(parent, request.out_dir)
-    if not re.fullmatch(MODEL_ID_PATTERN, model_id):
-        raise TrainerError(f"--model-id {model_id!r}: must match {MODEL_ID_PATTERN}")
+    if request.overrides:
+        preset = apply_overrides(preset, request.overrides)
     train_request = TrainRequest(
         preset=preset,
         preset_name=parent.manifest.preset_name,
@@ -498,29 +723,14 @@ def retrain(request: RetrainRequest) -> Checkpoint:
         seeds=[request.seed],
         command=request.command,
         quiet=request.quiet,
-        test_episodes=request.test_episodes,
+        max_minutes=request.max_minutes,
+        test_episodes=0,
         parent_model_id=parent.model_id,
         feedback_rows=len(transitions),
+        extra_manifest={"retrain": summary},
     )
     folder = prepare_run_folder(train_request)
     write_run_files(train_request, folder)
-    (folder / "feedback.json").write_text(
-        json.dumps(
-            {
-                "source": _source_label(request.feedback),
-                "used": [
-                    {"feedback_id": t.feedback_id, "recommendation_id": t.recommendation_id,
-                     "decision": t.decision, "reward": t.reward,
-                     "next_state": "measured" if t.measured_next else "simulated"}
-                    for t in transitions
-                ],
-                "skipped": dict(skipped),
-            },
-            indent=1,
-        )
-        + "\n",
-        encoding="utf-8",
-    )
     env = CutterChangingEnv(config=site)
     model = rebuild_sb3_model(
         parent, env, seed=request.seed, learning_starts=0,
@@ -540,6 +750,28 @@ def retrain(request: RetrainRequest) -> Checkpoint:
         store_evaluation(checkpoint, comparison, command=request.command)
         checkpoint = load_checkpoint(folder)
     return checkpoint
+
+
+def _write_feedback_file(
+    folder: Path, source: str, transitions: list[FeedbackTransition], skipped: Counter[str]
+) -> None:
+    (folder / "feedback.json").write_text(
+        json.dumps(
+            {
+                "source": _source_label(source),
+                "used": [
+                    {"feedback_id": t.feedback_id, "recommendation_id": t.recommendation_id,
+                     "decision": t.decision, "reward": t.reward,
+                     "next_state": "measured" if t.measured_next else "simulated"}
+                    for t in transitions
+                ],
+                "skipped": dict(skipped),
+            },
+            indent=1,
+        )
+        + "\n",
+        encoding="utf-8",
+    )
 
 
 def _source_label(source: str) -> str:

@@ -22,6 +22,7 @@ from tbmsim.checkpoint.features import (
 )
 from tbmsim.checkpoint.summary import (
     HeldOutEvaluation,
+    RetrainSummary,
     SiteRules,
     ValidationSummary,
     ValueCalibration,
@@ -87,6 +88,9 @@ class Manifest(BaseModel):
     created_at: datetime
     parent_model_id: str | None = None
     feedback_rows: int = Field(0, ge=0)
+    retrain: RetrainSummary | None = Field(
+        None, description="What trainer retrain made the model from (None: not retrained)."
+    )
     command: list[str] = Field(default_factory=list)
     weights_file: str = Field("policy.pt", pattern=FILE_PATTERN)
     weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$")

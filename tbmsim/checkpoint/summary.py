@@ -22,7 +22,9 @@ __all__ = [
     "CalibrationFigures",
     "HeldOutEvaluation",
     "PairedDifference",
+    "ParentComparison",
     "PolicyRow",
+    "RetrainSummary",
     "SiteRules",
     "TunedRule",
     "ValidationSummary",
@@ -270,3 +272,55 @@ class HeldOutEvaluation(_Summary):
             rule_settings=rule_settings,
             paired_difference=PairedDifference.between(model, best),
         )
+
+
+class ParentComparison(_Summary):
+    """A retrained model against its parent, both played on the same held-out episodes of the
+    retrain's site (the parent as it is served: its own observation, rule and critic). The
+    paired interval decides ``trainer retrain --promote``: only a model whose interval is not
+    below 0 replaces the default."""
+
+    parent_model_id: str
+    seed: int = Field(description="First episode seed; the episodes are seed .. seed+episodes-1.")
+    episodes: int = Field(ge=1)
+    model_mean_reward: float
+    parent_mean_reward: float
+    paired_difference: PairedDifference = Field(description="Model minus parent, per seed.")
+
+    @model_validator(mode="after")
+    def _paired_with_the_parent(self) -> ParentComparison:
+        if self.paired_difference.n != self.episodes:
+            raise ValueError(
+                f"paired_difference.n {self.paired_difference.n} is not episodes {self.episodes}"
+            )
+        return self
+
+    @property
+    def not_worse(self) -> bool:
+        """True when the paired 95% interval is not below 0 (its low end is at least 0)."""
+        low = self.paired_difference.ci95_low
+        return low is not None and low >= 0.0
+
+
+class RetrainSummary(_Summary):
+    """What ``trainer retrain`` made this model from: its parent, the feedback rows it used
+    and the site it continued on."""
+
+    parent_model_id: str
+    feedback_source: str = Field(description="The export file or database URL (no password).")
+    feedback_ids: list[int] = Field(description="The feedback rows used, by id.")
+    demonstration_ids: list[int] = Field(
+        default_factory=list,
+        description="Of those, the rows whose performed plan was learned from as a "
+        "demonstration (it scored at least the rule's plan on sampled futures).",
+    )
+    measured_next_states: int = Field(
+        ge=0, description="Rows whose next state is the machine's next stored stroke."
+    )
+    site_file: str | None = Field(None, description="``--site``'s file (None: the parent's).")
+    site_sha256: str = Field(
+        pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the site's canonical JSON."
+    )
+    versus_parent: ParentComparison | None = Field(
+        None, description="The paired held-out comparison with the parent (None: not run)."
+    )

@@ -27,12 +27,13 @@ class SimulatedStroke:
 
 def simulate_stream(
     site: SiteConfig, seed: int, strokes: int, *, penetration: bool = True, thrust: bool = True,
-    first: int = 0,
+    first: int = 0, replace_below: float = 0.5,
 ) -> list[SimulatedStroke]:
     """``strokes`` requests of one machine: the lives after the stroke before (float32, as the
-    environment observes them), its blocky breaks and penetration, then the rule's plan."""
+    environment observes them), its blocky breaks and penetration, then the plan of an operator
+    who enters when a cutter is at 0 and renews every cutter below ``replace_below``."""
     env = CutterChangingEnv(site.with_overrides(strokes_per_episode=strokes))
-    rule = ThresholdRule(x=0.0, k=0, y=0.5)
+    rule = ThresholdRule(x=0.0, k=0, y=replace_below)
     life, _ = env.reset(seed=seed)
     out: list[SimulatedStroke] = []
     info: dict = {}

@@ -148,15 +148,25 @@ def distil(
     on_round: Callable[[dict], None] | None = None,
     stop: Callable[[], bool] | None = None,
     elapsed: Callable[[], float] | None = None,
+    warm: bool = False,
+    extra: Demonstrations | None = None,
 ) -> ActorRun:
     """Behaviour cloning on ``demo_episodes`` expert-driven episodes, then ``dagger_rounds``
     rounds on episodes the actor drives; the actor of the best validation round is left in
     ``model``. ``stop`` returning True ends the rounds early (the best so far is kept);
-    ``elapsed``: the run's wall time so far, recorded with each round (the learning curve)."""
+    ``elapsed``: the run's wall time so far, recorded with each round (the learning curve).
+    ``warm``: the actor already holds trained weights (``trainer retrain``'s parent), which
+    are kept as the start instead of the zero detectors, and are the best so far until a round
+    validates higher. ``extra``: more demonstrations (the site's operators' plans) kept in the
+    data of every round."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     actor_mu = model.actor.mu
-    init_zero_detectors(actor_mu, config.n_cutters, offset=0)
+    if warm:
+        start_state = snapshot(actor_mu)
+        start_validation = evaluate_actor(actor_mu, config, validation_seeds, observer)
+    else:
+        init_zero_detectors(actor_mu, config.n_cutters, offset=0)
     run = ActorRun()
     n_s = config.strokes_per_episode
     next_seed = first_seed
@@ -187,6 +197,8 @@ def distil(
     seeds = list(range(next_seed, next_seed + preset.demo_episodes))
     next_seed += preset.demo_episodes
     data, totals = collect_parallel(expert, config, seeds, observer, workers=preset.workers)
+    if extra is not None:
+        data = data.extend(extra)
     run.strokes += len(seeds) * n_s
     optimizer, loss = fit(
         actor_mu,
@@ -198,6 +210,9 @@ def distil(
     )
     run.best_validation = record("bc", loss, float(totals.mean()))
     best_state = snapshot(actor_mu)
+    if warm and start_validation > run.best_validation:
+        # The parent's actor validated higher than its refit: it stays the one to beat.
+        run.best_validation, run.best_round, best_state = start_validation, -1, start_state
     for round_index in range(preset.dagger_rounds):
         if stop is not None and stop():
             break

@@ -199,15 +199,23 @@ def label_episodes(
 
 
 def fit_critic(
-    labels: Labels, families: Sequence[str], steps: int, seed: int, hidden: int
+    labels: Labels,
+    families: Sequence[str],
+    steps: int,
+    seed: int,
+    hidden: int,
+    start: dict | None = None,
 ) -> CandidateCritic:
-    """Regress each labelled candidate's advantage from its state (minibatches of 256)."""
+    """Regress each labelled candidate's advantage from its state (minibatches of 256);
+    ``start``: weights to begin from (``trainer retrain``: the parent's critic)."""
     torch.manual_seed(seed)
     x = torch.as_tensor(labels.features, dtype=torch.float32)
     state = torch.as_tensor(labels.state)
     family = torch.as_tensor(labels.family)
     y = torch.as_tensor(labels.advantage, dtype=torch.float32)
     critic = CandidateCritic(x.shape[1], len(families), hidden)
+    if start is not None:
+        critic.load_state_dict(start, strict=True)
     if len(y) == 0:
         return critic.eval()
     optimizer = torch.optim.Adam(critic.parameters(), lr=1e-3)

@@ -15,6 +15,8 @@ folder under ``stages/``:
    the critic's calibration against Monte-Carlo returns.
 
 ``--seeds N`` fits stages 2 and 3 for N seeds and keeps the actor with the best validation.
+``trainer retrain`` runs the same stages from a parent model and the site's operator feedback
+(:mod:`trainer.recipe.continuation`).
 ``--max-minutes`` bounds the whole run: each stage gets a share of the time left, stops its
 loop when that share is spent and hands on the best it has so far; the evaluation is never cut
 short (it is what says whether the model may be trusted).
@@ -53,10 +55,19 @@ from tbmsim.evaluation import (
 )
 from tbmsim.policies import RULE_KINDS, UrgencyRule, make_rule
 from tbmsim.rules_tuning import grid_points, tune_rules, write_rule_settings
-from trainer.agents import save_checkpoint
+from trainer.agents import load_policy_weights, save_checkpoint
 from trainer.evaluate import evaluate_checkpoint
 from trainer.recipe.actor import agent_preset, distil, make_agent, recipe_observer
+from trainer.recipe.continuation import (
+    OperatorStrokes,
+    operator_demonstrations,
+    operator_value_strokes,
+    parent_actor_fits,
+    parent_critic_state,
+    score_operator_plans,
+)
 from trainer.recipe.critic import (
+    CRITIC_FEATURES,
     CandidateFamilies,
     choose_margin,
     critic_policy,
@@ -108,6 +119,12 @@ class RecipeRequest:
     """Wall-time bound of the whole run (the best so far is kept)."""
     test_episodes: int = 100
     """Held-out episodes of the final comparison (0: skip it)."""
+    parent: Checkpoint | None = None
+    """``trainer retrain``: the model whose weights start the stages (where their shapes fit)."""
+    operators: OperatorStrokes | None = None
+    """``trainer retrain``: the strokes the site's operators decided, to learn from."""
+    extra_manifest: dict[str, Any] = field(default_factory=dict)
+    """More manifest fields (``trainer retrain``: the parent and the feedback)."""
 
 
 @dataclass
@@ -209,7 +226,9 @@ def _stage_rules(request: RecipeRequest, clock: StageClock, progress: _Progress,
             TRAIN_SEED_BASE,
             workers=preset.workers,
             on_point=lambda *_: bar.update(1),
-            stop=clock.out_of_time,
+            # A retrained model is compared with its site's best rule: a tuning cut short
+            # would make that rule look worse than it is.
+            stop=None if request.parent is not None else clock.out_of_time,
         )
     settings_path = write_rule_settings(
         tuned,
@@ -264,7 +283,13 @@ def _stage_critic(
             stop=clock.out_of_time,
         )
     labelled = time.monotonic()
-    network = fit_critic(labels, families.names, preset.critic_steps, seed, preset.critic_hidden)
+    start = None
+    if request.parent is not None:
+        inputs = len(CRITIC_FEATURES) * site.n_cutters
+        start = parent_critic_state(request.parent, inputs, families.names, preset.critic_hidden)
+    network = fit_critic(
+        labels, families.names, preset.critic_steps, seed, preset.critic_hidden, start=start
+    )
     margin, tried = choose_margin(
         network,
         families,
@@ -290,6 +315,7 @@ def _stage_critic(
         "margin": margin,
         "by_margin": tried,
         "validation_seeds": [VALIDATION_SEED_BASE, preset.validation_episodes],
+        "started_from_parent": start is not None,
     }
     spent = clock.end()
     summary["seconds"] = spent
@@ -312,10 +338,14 @@ def _stage_actor(
     expert,
     seed: int,
     rule_validation: float,
+    demonstrations=None,
 ):
     preset, site = request.preset, request.site
     observer = recipe_observer(site, rule, expert)
     model = make_agent(site, preset, observer, seed)
+    warm = request.parent is not None and parent_actor_fits(request.parent, site, preset)
+    if warm:
+        load_policy_weights(model, request.parent)
     validation_seeds = list(
         range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + preset.validation_episodes)
     )
@@ -333,6 +363,8 @@ def _stage_actor(
             on_round=lambda _row: bar.update(1),
             stop=clock.out_of_time,
             elapsed=clock.elapsed,
+            warm=warm,
+            extra=demonstrations,
         )
     spent = clock.end()
     out = folder / "stages" / "3-actor" / f"seed-{seed}"
@@ -348,6 +380,8 @@ def _stage_actor(
             "labelled_states": run.labelled_states,
             "strokes": run.strokes,
             "seconds": spent,
+            "started_from_parent": warm,
+            "operator_demonstrations": 0 if demonstrations is None else len(demonstrations),
         },
     )
     progress.line(
@@ -382,6 +416,12 @@ def _stage_values(
         explore=preset.value_explore,
         rng=rng,
     )
+    operator_strokes = 0
+    if request.operators is not None and len(request.operators):
+        strokes = strokes.join(
+            operator_value_strokes(request.operators, best.observer, best.model.actor.mu)
+        )
+        operator_strokes = len(request.operators)
     chunks = max(1, -(-preset.value_steps // 250))
     with progress.bar("4/5 values", chunks, "chunks") as bar:
         losses = fit_values(
@@ -412,6 +452,7 @@ def _stage_values(
     summary = {
         "trained": True,
         "strokes": len(strokes),
+        "operator_strokes": operator_strokes,
         "losses": losses,
         "value_margin": value_margin,
         "advice_validation": tried,
@@ -447,6 +488,17 @@ def run_recipe(request: RecipeRequest) -> Checkpoint:
     rule_validation = float(
         evaluate(rule, site, preset.validation_episodes, VALIDATION_SEED_BASE).reward.mean
     )
+    demonstrations_kept: list[bool] = []
+    if request.operators is not None and len(request.operators):
+        scored = score_operator_plans(request.operators, rule, site, preset, seed=request.seeds[0])
+        demonstrations_kept = [row["kept"] for row in scored]
+        _write_json(folder / "stages" / "operators.json", scored)
+        differing = [row for row in scored if not row["same_as_rule"]]
+        progress.line(
+            f"operator plans: {sum(demonstrations_kept)} of {len(scored)} are demonstrations "
+            f"for the actor ({len(differing) - sum(row['kept'] for row in differing)} of the "
+            f"{len(differing)} that differ from the rule's plan scored less on sampled futures)"
+        )
     runs: list[_SeedRun] = []
     for k, seed in enumerate(request.seeds):
         left = n_seeds - k
@@ -457,8 +509,14 @@ def run_recipe(request: RecipeRequest) -> Checkpoint:
         shares["critic"] -= shares["critic"] / left
         expert = critic_policy(network, families, margin, rule)
         begin("actor", shares["actor"] / left)
+        demonstrations = None
+        if demonstrations_kept:
+            demonstrations = operator_demonstrations(
+                request.operators, demonstrations_kept, recipe_observer(site, rule, expert)
+            )
         model, observer, actor = _stage_actor(
-            request, clock, progress, folder, rule, expert, seed, rule_validation
+            request, clock, progress, folder, rule, expert, seed, rule_validation,
+            demonstrations,
         )
         shares["actor"] -= shares["actor"] / left
         runs.append(_SeedRun(seed, network, margin, critic_summary, model, observer, actor))
@@ -516,6 +574,7 @@ def run_recipe(request: RecipeRequest) -> Checkpoint:
         },
         stage_seconds=dict(clock.seconds),
         command=list(request.command),
+        **request.extra_manifest,
     )
     (folder / "rule_settings.yaml").write_text(
         settings_path.read_text(encoding="utf-8"), encoding="utf-8"

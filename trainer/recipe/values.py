@@ -37,6 +37,7 @@ from trainer.recipe.preset import RecipePreset
 
 __all__ = [
     "Strokes",
+    "actor_targets",
     "advised_returns",
     "calibrate",
     "drive",
@@ -61,8 +62,18 @@ class Strokes:
     def __len__(self) -> int:
         return len(self.reward)
 
+    def join(self, other: Strokes) -> Strokes:
+        return Strokes(
+            np.concatenate([self.obs, other.obs]),
+            np.concatenate([self.plan, other.plan]),
+            np.concatenate([self.reward, other.reward]),
+            np.concatenate([self.next_obs, other.next_obs]),
+            np.concatenate([self.next_plan, other.next_plan]),
+        )
 
-def _actor_targets(actor_mu, obs: np.ndarray, n: int) -> np.ndarray:
+
+def actor_targets(actor_mu, obs: np.ndarray, n: int) -> np.ndarray:
+    """The per-cutter targets of the deterministic actor's plans for a batch of observations."""
     with torch.inference_mode():
         actions = actor_mu(torch.as_tensor(obs, dtype=torch.float32)).numpy()
     return np.stack([decode_targets(a, n) for a in actions])
@@ -83,7 +94,7 @@ def drive(
     envs = [CutterChangingEnv(config=config) for _ in seeds]
     life = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
     obs = observer(life)
-    mine = _actor_targets(actor_mu, obs, n)
+    mine = actor_targets(actor_mu, obs, n)
     keep: dict[str, list] = {k: [] for k in ("obs", "plan", "reward", "next_obs", "next_plan")}
     for _ in range(config.strokes_per_episode):
         played = mine.copy()
@@ -103,7 +114,7 @@ def drive(
             nxt.append(state)
         life = np.stack(nxt)
         next_obs = observer(life)
-        next_mine = _actor_targets(actor_mu, next_obs, n)
+        next_mine = actor_targets(actor_mu, next_obs, n)
         keep["obs"].append(obs)
         keep["plan"].append(played)
         keep["reward"].append(rewards)
@@ -208,7 +219,7 @@ def advised_returns(
         totals = np.zeros(len(envs))
         for _ in range(config.strokes_per_episode):
             obs = observer(life)
-            mine = _actor_targets(model.actor.mu, obs, n)
+            mine = actor_targets(model.actor.mu, obs, n)
             played = mine.copy()
             rules = np.stack([observer.rule(state).to_targets(n) for state in life])
             differ = np.flatnonzero((rules != mine).any(axis=1))
@@ -241,7 +252,7 @@ def calibrate(
         q, rewards, acts = [], [], []
         for _ in range(config.strokes_per_episode):
             obs = observer(life)[None, :]
-            mine = _actor_targets(model.actor.mu, obs, n)
+            mine = actor_targets(model.actor.mu, obs, n)
             q.append(float(_q(model.critic, obs, mine)[0]))
             acts.append(bool((mine[0] != LEAVE).any()))
             life, r, *_ = env.step_plan(Plan.from_targets(mine[0]))
