@@ -1,10 +1,12 @@
-"""``python -m tbmsim``: evaluate and tune the rule-based policies, plot episodes, and plan one
-episode with perfect foresight (``oracle``)."""
+"""``python -m tbmsim``: evaluate and tune the rule-based policies, plot episodes, plan one
+episode with perfect foresight (``oracle``), and run a simulated TBM against the service
+(``stream``)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -111,6 +113,32 @@ def cmd_oracle(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stream(args: argparse.Namespace) -> int:
+    from tbmsim.stream import StreamError, StreamRequest, stream_machine
+
+    request = StreamRequest(
+        url=args.url,
+        site=_site(args),
+        tbm_id=args.tbm_id,
+        strokes=args.strokes,
+        seed=args.seed,
+        first_stroke=args.first_stroke,
+        api_key=args.api_key or os.environ.get("TBM_API_KEY") or None,
+        model=args.model,
+        operator=args.operator,
+        retry_at=args.retry_at,
+        stale_at=args.stale_at,
+        feedback=not args.no_feedback,
+    )
+    try:
+        report = stream_machine(request)
+    except StreamError as err:
+        print(f"python -m tbmsim stream: error: {err}", file=sys.stderr)
+        return 1
+    print(json.dumps(report.as_json()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m tbmsim", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -152,6 +180,27 @@ def build_parser() -> argparse.ArgumentParser:
     orc.add_argument("--bound-iterations", type=non_negative_int, default=20_000,
                      help="subgradient steps for the upper bound (0: none)")
     orc.set_defaults(func=cmd_oracle)
+
+    st = sub.add_parser(
+        "stream", help="a simulated TBM: send every stroke to the service, carry out its advice"
+    )
+    st.add_argument("--url", default="http://127.0.0.1:8000", help="the service's base URL")
+    st.add_argument("--site", help="the machine's true site YAML (default: the docs/model.md "
+                    "defaults)")
+    st.add_argument("--tbm-id", required=True, help="the machine's id in the service's ledger")
+    st.add_argument("--strokes", type=positive_int, default=1000, help="strokes to bore")
+    st.add_argument("--seed", type=non_negative_int, default=0, help="the episode bored")
+    st.add_argument("--first-stroke", type=non_negative_int, default=0,
+                    help="stroke number of the first request")
+    st.add_argument("--api-key", help="X-API-Key to send (default: $TBM_API_KEY)")
+    st.add_argument("--model", help="ask this model id (default: the service's choice)")
+    st.add_argument("--operator", default="simulated-operator", help="name on the feedback")
+    st.add_argument("--retry-at", type=non_negative_int,
+                    help="send this stroke (counted from 0) twice, as after a timeout")
+    st.add_argument("--stale-at", type=non_negative_int,
+                    help="after this stroke, send one with a lower stroke number")
+    st.add_argument("--no-feedback", action="store_true", help="send no POST /feedback")
+    st.set_defaults(func=cmd_stream)
     return parser
 
 

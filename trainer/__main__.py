@@ -118,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     retrain = sub.add_parser(
         "retrain", help="continue a model on its (calibrated) site with operator feedback"
     )
-    retrain.add_argument("model", help="checkpoint folder, or a model id under models/")
+    retrain.add_argument("model", help="checkpoint folder, or a model id under --out")
     retrain.add_argument("--feedback", required=True, metavar="EXPORT_OR_DB_URL",
                          help="a JSONL file of the service's GET /feedback/export, or the "
                          "service's database URL (SQLAlchemy)")
@@ -399,7 +399,8 @@ def _run_retrain(args: argparse.Namespace, argv: list[str]) -> int:
     from trainer.retrain import RetrainRequest, promote, retrain, versus_parent_figures
     from trainer.training import TrainerError
 
-    parent = resolve_model(args.model)
+    # A model id is looked up where the new model goes: a site keeps its line in one folder.
+    parent = resolve_model(args.model, args.out)
     test_episodes = args.test_episodes
     if test_episodes is None:
         test_episodes = 100 if parent.manifest.recipe is not None else 20
