@@ -673,17 +673,19 @@ def _continue_recipe(
         test_episodes=request.test_episodes,
         parent=parent,
         operators=_operator_strokes(transitions),
-        extra_manifest={},
-    )
-    checkpoint = run_recipe(recipe_request)
-    scored = checkpoint.path / "stages" / "operators.json"
-    kept = [row["feedback_id"] for row in json.loads(scored.read_text()) if row["kept"]]
-    manifest = checkpoint.manifest.model_copy(
-        update={
+        extra_manifest={
             "parent_model_id": parent.model_id,
             "feedback_rows": len(transitions),
-            "retrain": summary.model_copy(update={"demonstration_ids": kept}),
-        }
+            "retrain": summary,
+        },
+    )
+    checkpoint = run_recipe(recipe_request)
+    # Which plans were demonstrations is the run folder's record of the operators' stage.
+    scored = json.loads((checkpoint.path / "stages" / "operators.json").read_text())
+    kept = [row["feedback_id"] for row in scored if row["kept"]]
+    manifest = checkpoint.manifest.model_copy(
+        update={"retrain": checkpoint.manifest.retrain.model_copy(
+            update={"demonstration_ids": kept})}
     )
     write_manifest(checkpoint.path, manifest)
     return load_checkpoint(checkpoint.path)
