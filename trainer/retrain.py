@@ -8,7 +8,10 @@ How it continues depends on what made the model:
   they score at least the rule's plan, and every feedback stroke in the TD3 critic's data
   (:mod:`trainer.recipe.continuation`);
 - a Stable-Baselines3 off-policy model (TD3, DDPG, SAC) gets the feedback strokes in its replay
-  buffer, then more training steps of its own preset.
+  buffer, then more training steps of its own preset;
+- a Stable-Baselines3 on-policy model (PPO, A2C) has no replay buffer: its policy first clones
+  the operators' plans that score at least the rule's (maximum likelihood of their actions),
+  then trains more steps of its own preset.
 
 Either way the new model is evaluated paired against the parent on held-out seeds of the site
 (``versus_parent`` in its manifest's ``retrain``), and ``--promote`` makes it ``models/DEFAULT``
@@ -33,7 +36,6 @@ accepted or modified recommendation is one transition:
 
 Only the decision in force on a recommendation counts: a row that a later correction supersedes
 (its ``corrects``) is skipped. Rejected rows say nothing about what was done and are not used.
-PPO and A2C have no replay buffer and no recipe to continue: they are refused.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+import torch
 from sqlalchemy import JSON, DateTime, Float, Integer, String, column, create_engine, select, table
 from sqlalchemy.engine import Connection, Engine, make_url
 from sqlalchemy.exc import ArgumentError, SQLAlchemyError
@@ -70,10 +73,13 @@ from tbmsim.evaluation import TEST_SEED_BASE
 from tbmsim.evaluation import evaluate as evaluate_policy
 from tbmsim.feedback import EXPORT_COLUMNS, OPTIONAL_COLUMNS
 from tbmsim.geology import generate_geology
+from tbmsim.policies import UrgencyRule, load_rule_settings, make_rule
 from tbmsim.reward import bearing_failure, reward
 from trainer.agents import rebuild_sb3_model
 from trainer.evaluate import CheckpointPolicy, evaluate_checkpoint, store_evaluation
-from trainer.presets import OFF_POLICY, apply_overrides, build_preset
+from trainer.presets import OFF_POLICY, apply_overrides, build_preset, load_preset
+from trainer.recipe.continuation import OperatorStrokes, score_operator_plans
+from trainer.recipe.preset import RecipePreset
 from trainer.training import (
     TrainerError,
     TrainRequest,
@@ -156,6 +162,11 @@ class FeedbackTransition:
 
 
 T = TypeVar("T")
+
+# Minibatch steps of maximum likelihood on the operators' kept plans before an on-policy agent
+# trains on: enough for a small policy to take up a few hundred plans, few enough not to wipe
+# out what the agent learned from its own episodes.
+DEMONSTRATION_STEPS = 300
 
 # The service's two tables, as far as the export and `trainer calibrate` read them: a Core
 # description of the columns (their names are the service's contract, app/db/models.py), not
@@ -509,10 +520,11 @@ def retrain(request: RetrainRequest) -> Checkpoint:
     rules and the parent when ``test_episodes`` > 0."""
     parent = request.parent
     recipe_made = parent.manifest.recipe is not None
-    if not recipe_made and parent.algorithm not in OFF_POLICY:
+    if not recipe_made and not parent.observer.plain:
         raise TrainerError(
-            f"retrain: {parent.model_id} is {parent.algorithm}, an on-policy algorithm without a "
-            "replay buffer; retrain needs a site-recipe model or TD3, DDPG or SAC"
+            f"retrain: {parent.model_id} observes {', '.join(parent.manifest.observation_features)}"
+            " but was not made by the site recipe; retrain continues recipe models and SB3 models "
+            "that observe the cutter lives"
         )
     site = request.site or parent.site_config
     if site.n_cutters != parent.n_cutters:
@@ -547,7 +559,7 @@ def retrain(request: RetrainRequest) -> Checkpoint:
     if recipe_made:
         checkpoint = _continue_recipe(request, site, model_id, transitions, summary)
     else:
-        checkpoint = _continue_replay(request, site, model_id, transitions, summary)
+        checkpoint = _continue_sb3(request, site, model_id, transitions, summary)
     _write_feedback_file(checkpoint.path, request.feedback, transitions, skipped)
     if request.test_episodes > 0:
         versus = compare_with_parent(checkpoint, parent, site, request.test_episodes)
@@ -626,9 +638,7 @@ def _bound(value: float | None) -> str:
     return "n/a" if value is None else f"{value:+.3f}"
 
 
-def _operator_strokes(transitions: list[FeedbackTransition]):
-    from trainer.recipe.continuation import OperatorStrokes
-
+def _operator_strokes(transitions: list[FeedbackTransition]) -> OperatorStrokes:
     return OperatorStrokes(
         feedback_ids=[t.feedback_id for t in transitions],
         lives=np.stack([t.life for t in transitions]),
@@ -646,7 +656,6 @@ def _continue_recipe(
     summary: RetrainSummary,
 ) -> Checkpoint:
     """The parent's own recipe again on ``site``, started from its weights."""
-    from trainer.recipe.preset import RecipePreset
     from trainer.recipe.run import RecipeRequest, run_recipe
 
     parent = request.parent
@@ -691,24 +700,56 @@ def _continue_recipe(
     return load_checkpoint(checkpoint.path)
 
 
-def _continue_replay(
+def _scoring_rule(parent: Checkpoint, site: SiteConfig) -> UrgencyRule:
+    """The urgency rule the operators' plans are scored against: the one tuned for the model's
+    site where its manifest carries it, else the repo's; on ``site``'s wear either way."""
+    params = None
+    if parent.site_rules is not None and "urgency" in parent.site_rules.rules:
+        params = dict(parent.site_rules.rules["urgency"].params)
+    if params is None:
+        params = load_rule_settings().get("urgency", {})
+    return make_rule("urgency", site, **params)
+
+
+def clone_demonstrations(
+    model, observations: np.ndarray, actions: np.ndarray, steps: int, seed: int
+) -> float:
+    """Maximum likelihood of the demonstrated actions under an SB3 on-policy agent's policy
+    (minibatches of up to 64, the agent's own optimiser); returns the last step's loss."""
+    policy = model.policy
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.as_tensor(observations, dtype=torch.float32)
+    act = torch.as_tensor(actions, dtype=torch.float32)
+    loss = torch.zeros(())
+    policy.set_training_mode(True)
+    for _ in range(steps):
+        batch = torch.randint(len(obs), (min(64, len(obs)),), generator=generator)
+        _, log_prob, _ = policy.evaluate_actions(obs[batch], act[batch])
+        loss = -log_prob.mean()
+        policy.optimizer.zero_grad()
+        loss.backward()
+        policy.optimizer.step()
+    policy.set_training_mode(False)
+    return float(loss.detach())
+
+
+def _continue_sb3(
     request: RetrainRequest,
     site: SiteConfig,
     model_id: str,
     transitions: list[FeedbackTransition],
     summary: RetrainSummary,
 ) -> Checkpoint:
-    """The feedback strokes in an SB3 off-policy agent's replay buffer, then its own preset's
-    training steps on ``site``."""
+    """An SB3 agent continued with its own preset on ``site``: off-policy, the feedback strokes
+    in its replay buffer first; on-policy, the operators' plans that score at least the rule's
+    cloned first."""
     parent = request.parent
-    if not parent.observer.plain:
-        raise TrainerError(
-            f"retrain: {parent.model_id} observes {', '.join(parent.manifest.observation_features)}"
-            " but was not made by the site recipe; retrain continues recipe models and SB3 models "
-            "that observe the cutter lives"
-        )
+    off_policy = parent.algorithm in OFF_POLICY
     timesteps = 10_000 if request.timesteps is None else request.timesteps
-    overrides: dict[str, Any] = {"timesteps": timesteps, "learning_starts": 0}
+    overrides: dict[str, Any] = {"timesteps": timesteps}
+    if off_policy:
+        # The feedback is in the buffer already: learn from the first step.
+        overrides["learning_starts"] = 0
     if request.eval_every is not None:
         overrides["eval_every"] = request.eval_every
     if request.eval_episodes is not None:
@@ -716,6 +757,16 @@ def _continue_replay(
     preset = build_preset({**parent.manifest.preset, **overrides}, what="retrain preset")
     if request.overrides:
         preset = apply_overrides(preset, request.overrides)
+    demonstrations: list[int] = []
+    if not off_policy:
+        # Scored on the site recipe's futures (trainer/presets/critic-plan.yaml).
+        _, recipe = load_preset("critic-plan")
+        operators = _operator_strokes(transitions)
+        scored = score_operator_plans(
+            operators, _scoring_rule(parent, site), site, recipe, seed=request.seed
+        )
+        demonstrations = [row["feedback_id"] for row in scored if row["kept"]]
+        summary = summary.model_copy(update={"demonstration_ids": demonstrations})
     train_request = TrainRequest(
         preset=preset,
         preset_name=parent.manifest.preset_name,
@@ -734,15 +785,28 @@ def _continue_replay(
     folder = prepare_run_folder(train_request)
     write_run_files(train_request, folder)
     env = CutterChangingEnv(config=site)
+    rebuilt = {"learning_starts": 0} if off_policy else {}
     model = rebuild_sb3_model(
-        parent, env, seed=request.seed, learning_starts=0,
-        tensorboard_log=str(folder / "tensorboard"),
+        parent, env, seed=request.seed, tensorboard_log=str(folder / "tensorboard"), **rebuilt
     )
-    for t in transitions:
-        model.replay_buffer.add(
-            t.observation[None], t.next_observation[None], t.action[None],
-            np.array([t.reward], dtype=np.float32), np.array([False]), [{}],
-        )
+    if off_policy:
+        for t in transitions:
+            model.replay_buffer.add(
+                t.observation[None], t.next_observation[None], t.action[None],
+                np.array([t.reward], dtype=np.float32), np.array([False]), [{}],
+            )
+    else:
+        (folder / "stages").mkdir()
+        (folder / "stages" / "operators.json").write_text(json.dumps(scored, indent=1) + "\n")
+        kept = [t for t in transitions if t.feedback_id in set(demonstrations)]
+        if kept:
+            clone_demonstrations(
+                model,
+                np.stack([t.observation for t in kept]),
+                np.stack([t.action for t in kept]),
+                DEMONSTRATION_STEPS,
+                request.seed,
+            )
     run = train_agent(train_request, request.seed, folder, model=model)
     if run.checkpoint is None:
         raise TrainerError("retrain produced no checkpoint (no validation was run)")

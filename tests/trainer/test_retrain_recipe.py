@@ -27,8 +27,15 @@ from trainer.retrain import promote, site_digest
 pytest.importorskip("app.db.models", reason="the service's tables (app/db/models.py)")
 
 MODELS = Path(__file__).resolve().parents[2] / "models"
-# The kinds of model the trainer makes that retrain continues, each retrained below.
-RETRAINED_KINDS = ("recipe", "TD3")
+# Every kind of model the trainer makes, each retrained below.
+RETRAINED_KINDS = ("recipe", "TD3", "DDPG", "SAC", "PPO", "A2C")
+SB3_SIZES = {
+    "TD3": ["--set", "critic_arch=[16]", "--set", "learning_starts=50"],
+    "DDPG": ["--set", "critic_arch=[16]", "--set", "learning_starts=50"],
+    "SAC": ["--set", "critic_arch=[16]", "--set", "learning_starts=50"],
+    "PPO": ["--set", "n_steps=64", "--set", "batch_size=32"],
+    "A2C": ["--set", "n_steps=8"],
+}
 
 
 def _sets(settings: list[str]) -> list[str]:
@@ -45,11 +52,11 @@ def parents(tmp_path_factory, small_site_file) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("parents")
     assert main(["train", "--site", small_site_file, *_sets(TINY_RECIPE), "--test-episodes", "0",
                  "--out", str(out), "--model-id", "recipe", "--quiet"]) == 0
-    assert main(["train", "--preset", "cpu-td3", "--set", "net_arch=[16]",
-                 "--set", "critic_arch=[16]", "--set", "learning_starts=50",
-                 "--site", small_site_file, "--timesteps", "200", "--eval-every", "100",
-                 "--eval-episodes", "1", "--test-episodes", "0", "--out", str(out),
-                 "--model-id", "TD3", "--quiet"]) == 0
+    for kind, sizes in SB3_SIZES.items():
+        assert main(["train", "--preset", f"cpu-{kind.lower()}", "--set", "net_arch=[16]",
+                     *sizes, "--site", small_site_file, "--timesteps", "128", "--eval-every",
+                     "128", "--eval-episodes", "1", "--test-episodes", "0", "--out", str(out),
+                     "--model-id", kind, "--quiet"]) == 0
     return {kind: out / kind for kind in RETRAINED_KINDS}
 
 
@@ -86,8 +93,8 @@ def test_retrain_names_parent_feedback_and_site_and_compares_with_the_parent(
 ):
     site, site_file = calibrated
     out = tmp_path / "models"
-    sizing = ["--timesteps", "100", "--eval-every", "100", "--eval-episodes", "1"] \
-        if kind == "TD3" else _sets(TINY_RECIPE)
+    sizing = _sets(TINY_RECIPE) if kind == "recipe" else \
+        ["--timesteps", "128", "--eval-every", "128", "--eval-episodes", "1"]
     args = ["retrain", str(parents[kind]), "--feedback", stream_url, "--site", site_file,
             *sizing, "--test-episodes", "3", "--max-minutes", "5", "--out", str(out), "--quiet"]
     assert main(args) == 0
@@ -111,6 +118,13 @@ def test_retrain_names_parent_feedback_and_site_and_compares_with_the_parent(
     )
     assert f"model - parent: {versus.paired_difference.mean:+.3f}" in printed
     assert child.manifest.evaluation is not None
+    if kind in ("recipe", "PPO", "A2C"):
+        # The operators' plans that scored at least the rule's were learned as demonstrations.
+        scored = json.loads((child.path / "stages" / "operators.json").read_text())
+        assert retrained.demonstration_ids == [r["feedback_id"] for r in scored if r["kept"]]
+        assert retrained.demonstration_ids
+    else:
+        assert retrained.demonstration_ids == []  # they are in the replay buffer instead
     # The service's scan of a models folder (GET /models) loads it without an error.
     loaded, errors = scan_models(out)
     assert f"{kind}-r1" in loaded and not errors
@@ -250,3 +264,29 @@ def test_a_plan_that_moves_cutters_is_priced_at_stroke_zero(small_site):
         plan_returns(life, moving, futures, rule, small_site, 1.0), still + priced - unpriced
     )
     assert priced < unpriced
+
+
+def test_cloning_raises_the_likelihood_of_the_demonstrated_plans(parents, small_site):
+    import torch
+
+    from tbmsim.actions import encode
+    from tbmsim.env import CutterChangingEnv
+    from trainer.agents import rebuild_sb3_model
+    from trainer.retrain import clone_demonstrations
+
+    model = rebuild_sb3_model(load_checkpoint(parents["PPO"]), CutterChangingEnv(small_site),
+                              seed=0)
+    rng = np.random.default_rng(0)
+    observations = rng.uniform(0, 1, (40, 5)).astype(np.float32)
+    observations[:, 2] = 0.0
+    actions = np.stack([encode(Plan.build([2]), 5)] * 40).astype(np.float32)
+
+    def likelihood() -> float:
+        with torch.no_grad():
+            _, log_prob, _ = model.policy.evaluate_actions(torch.as_tensor(observations),
+                                                           torch.as_tensor(actions))
+        return float(log_prob.mean())
+
+    before = likelihood()
+    clone_demonstrations(model, observations, actions, steps=100, seed=1)
+    assert likelihood() > before + 1.0

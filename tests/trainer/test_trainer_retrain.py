@@ -189,16 +189,6 @@ def test_retrain_refuses_a_database_without_usable_feedback(parent, tmp_path, ca
     assert not out.exists()
 
 
-def test_retrain_refuses_on_policy_agents(tmp_path, small_site_file, capsys):
-    args = ["train", "--preset", "cpu-a2c", "--set", "net_arch=[16]", "--site", small_site_file,
-            "--timesteps", "50", "--eval-every", "50", "--eval-episodes", "1",
-            "--test-episodes", "0", "--out", str(tmp_path), "--model-id", "a2c", "--quiet"]
-    assert main(args) == 0
-    url = _make_database(tmp_path / "feedback.sqlite", [ACCEPTED])
-    assert main(["retrain", str(tmp_path / "a2c"), "--feedback", url, "--quiet"]) == 2
-    assert "A2C, an on-policy algorithm" in capsys.readouterr().err
-
-
 def test_retrain_refuses_missing_database_and_bad_url(parent, tmp_path, capsys):
     missing = tmp_path / "absent.sqlite"
     assert main(["retrain", str(parent), "--feedback", f"sqlite:///{missing}"]) == 2
