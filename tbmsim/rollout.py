@@ -114,7 +114,7 @@ def futures_rng(seed: int, life: np.ndarray) -> np.random.Generator:
     return np.random.default_rng([seed, int.from_bytes(digest.digest(), "little")])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask):  # pragma: no cover
     """``tbmsim.policies.UrgencyRule`` on a state with a cutter at 0, into ``mask``."""
     n = state.shape[0]
@@ -149,7 +149,7 @@ def _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask):  # prag
                 mask[i] = keep
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python rollout
     life,
     first_masks,

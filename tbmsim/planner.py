@@ -1,0 +1,222 @@
+"""A planner for entry states: the rollout policy of docs/agent.md, 5.1, made fast.
+
+At a stroke where some cutter's life is 0 (the urgency rule enters) :class:`RolloutPlanner`
+lists the candidate plans of :func:`tbmsim.candidates.candidate_plans` (the rule's own first,
+then renew the cutters at 0 alone, with every cutter failing within h strokes at mean wear, with
+those inside the entry's span, with every cutter below a life level), draws ``futures`` fresh
+geologies of ``horizon`` strokes of the site model at once (:func:`tbmsim.rollout.sample_futures`,
+from a generator seeded by the planner's seed and the state itself: the same state always gets
+the same plan, and no real future is ever seen) and scores each candidate by the mean return of
+"candidate now, then the rule" on those same futures (common random numbers), in the compiled
+kernel :func:`tbmsim.rollout.urgency_rollout_returns`. The life left after the last stroke is
+credited at ``terminal_price`` times each cutter's replacement penalty. A candidate overrules
+the rule's plan only when its mean advantage over it exceeds ``margin_se`` standard errors of
+the paired per-future differences, so that noise alone does not overrule the rule.
+
+Outside entry states (no cutter at 0) the planner has nothing to decide: the rule does not enter
+there and :meth:`RolloutPlanner.decide` returns None at once.
+
+The defaults are the best setting of docs/agent.md, 5.1 (horizons 25/50/100/200, span horizons
+100/300, life level 0.5, terminal price 1, margin 2 se, H = 100) with more futures, which the
+kernel makes affordable (docs/results.md, "An advisor that plans").
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from tbmsim.actions import Plan
+from tbmsim.candidates import Candidate, candidate_plans
+from tbmsim.config import SiteConfig
+from tbmsim.policies import UrgencyRule
+from tbmsim.rollout import futures_rng, sample_futures, urgency_rollout_returns
+
+__all__ = [
+    "DEFAULT_FUTURES",
+    "DEFAULT_HORIZON",
+    "PlannedCandidate",
+    "PlannerDecision",
+    "PlannerPolicy",
+    "RolloutPlanner",
+]
+
+DEFAULT_FUTURES = 256
+DEFAULT_HORIZON = 100
+
+
+@dataclass(frozen=True)
+class PlannedCandidate:
+    """One candidate of an entry with its mean advantage over the rule's plan on the sampled
+    futures (per episode reward) and the standard error of that mean."""
+
+    candidate: Candidate
+    advantage: float
+    standard_error: float
+
+
+@dataclass(frozen=True)
+class PlannerDecision:
+    """What the planner chose at one entry state, and why."""
+
+    plan: Plan
+    chosen: int  # index into ``candidates``; 0 is the rule's own plan
+    candidates: tuple[PlannedCandidate, ...]
+
+    @property
+    def name(self) -> str:
+        return self.candidates[self.chosen].candidate.name
+
+    @property
+    def overrules_rule(self) -> bool:
+        return self.chosen != 0
+
+
+class RolloutPlanner:
+    """The urgency rule improved by one step of policy iteration at its entry states."""
+
+    def __init__(
+        self,
+        rule: UrgencyRule,
+        config: SiteConfig,
+        *,
+        futures: int = DEFAULT_FUTURES,
+        horizon: int = DEFAULT_HORIZON,
+        seed: int = 0,
+        terminal_price: float = 1.0,
+        margin_se: float = 2.0,
+        horizons: Sequence[float] = (25, 50, 100, 200),
+        span_horizons: Sequence[float] = (100, 300),
+        life_levels: Sequence[float] = (0.5,),
+    ) -> None:
+        if not isinstance(rule, UrgencyRule):
+            raise TypeError(
+                f"the rollout planner continues with the urgency rule; got {type(rule).__name__}"
+            )
+        if futures < 2 or horizon < 1:
+            raise ValueError("futures must be at least 2 and horizon at least 1")
+        if margin_se < 0 or terminal_price < 0:
+            raise ValueError("margin_se and terminal_price must be at least 0")
+        wear = np.asarray(rule.wear, dtype=np.float64)
+        if wear.shape != (config.n_cutters,):
+            raise ValueError(
+                f"the rule's wear is for {wear.shape[0]} cutters, the site has {config.n_cutters}"
+            )
+        self.rule = rule
+        self.config = config
+        self.futures = int(futures)
+        self.horizon = int(horizon)
+        self.seed = int(seed)
+        self.terminal_price = float(terminal_price)
+        self.margin_se = float(margin_se)
+        self.horizons = tuple(float(h) for h in horizons)
+        self.span_horizons = tuple(float(h) for h in span_horizons)
+        self.life_levels = tuple(float(v) for v in life_levels)
+        self.wear = wear
+        self._params = {
+            "horizon": float(rule.horizon),
+            "urgency": float(rule.urgency),
+            "span_bonus": float(rule.span_bonus),
+        }
+
+    @property
+    def name(self) -> str:
+        return (
+            f"rollout({self.rule.name}, K={self.futures}, H={self.horizon}, "
+            f"terminal_price={self.terminal_price:g}, margin_se={self.margin_se:g}, "
+            f"seed={self.seed})"
+        )
+
+    def describe(self) -> dict[str, object]:
+        """The settings, as the service and the benchmark report them."""
+        return {
+            "rule": self.rule.name,
+            "futures": self.futures,
+            "horizon": self.horizon,
+            "seed": self.seed,
+            "terminal_price": self.terminal_price,
+            "margin_se": self.margin_se,
+            "horizons": list(self.horizons),
+            "span_horizons": list(self.span_horizons),
+            "life_levels": list(self.life_levels),
+        }
+
+    def decide(self, life: np.ndarray, rule_plan: Plan | None = None) -> PlannerDecision | None:
+        """The plan for an entry state with every candidate's advantage; None where no cutter is
+        at 0 (nothing to decide). ``rule_plan``: the rule's plan for ``life`` when the caller
+        has it already."""
+        life = np.asarray(life, dtype=np.float64)
+        if life.shape != (self.config.n_cutters,):
+            raise ValueError(f"life must have {self.config.n_cutters} values")
+        if life.min() > 0.0:
+            return None
+        if rule_plan is None:
+            rule_plan = self.rule(life)
+        candidates = candidate_plans(
+            life, rule_plan, self.wear, self.horizons, self.span_horizons, self.life_levels
+        )
+        if len(candidates) == 1:
+            only = PlannedCandidate(candidates[0], 0.0, 0.0)
+            return PlannerDecision(rule_plan, 0, (only,))
+        masks = np.zeros((len(candidates), self.config.n_cutters), dtype=np.bool_)
+        for row, candidate in zip(masks, candidates, strict=True):
+            row[list(candidate.plan.replace)] = True
+        futures = sample_futures(
+            self.config, futures_rng(self.seed, life), self.futures, self.horizon
+        )
+        returns = urgency_rollout_returns(
+            life, masks, futures, self._params, self.wear, self.config, self.terminal_price
+        )
+        advantage = returns - returns[0]
+        mean = advantage.mean(axis=1)
+        se = advantage.std(axis=1, ddof=1) / np.sqrt(self.futures)
+        eligible = mean > self.margin_se * se
+        eligible[0] = True
+        best = int(np.argmax(np.where(eligible, mean, -np.inf)))
+        scored = tuple(
+            PlannedCandidate(c, float(m), float(e))
+            for c, m, e in zip(candidates, mean, se, strict=True)
+        )
+        return PlannerDecision(candidates[best].plan, best, scored)
+
+    def __call__(self, observation: np.ndarray) -> Plan:
+        """As a ``tbmsim`` policy: the planner's plan at entries, the rule's elsewhere."""
+        decision = self.decide(observation)
+        return self.rule(observation) if decision is None else decision.plan
+
+
+class PlannerPolicy:
+    """A policy that plans at entry states and follows ``elsewhere`` on every other stroke:
+    what the service answers with ``"planner": "rollout"`` (the model's plan where no cutter is
+    at 0, the planner's where one is). Counts its decisions for a report."""
+
+    def __init__(
+        self,
+        planner: RolloutPlanner,
+        elsewhere: Callable[[np.ndarray], Plan | np.ndarray],
+        name: str | None = None,
+    ) -> None:
+        self.planner = planner
+        self.elsewhere = elsewhere
+        self.name = name or planner.name
+        self.decisions = 0
+        self.overruled = 0
+        self.seconds: list[float] = []  # per decision
+
+    def reset(self) -> None:
+        reset = getattr(self.elsewhere, "reset", None)
+        if reset is not None:
+            reset()
+
+    def __call__(self, observation: np.ndarray) -> Plan | np.ndarray:
+        start = time.perf_counter()
+        decision = self.planner.decide(observation)
+        if decision is None:
+            return self.elsewhere(observation)
+        self.seconds.append(time.perf_counter() - start)
+        self.decisions += 1
+        self.overruled += decision.overrules_rule
+        return decision.plan
