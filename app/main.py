@@ -26,6 +26,7 @@ from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
+from app.services.planner import warm_up_planner
 from app.services.registry import FleetError, ModelRegistry
 from tbmsim.actions import warm_up_kernels
 
@@ -76,6 +77,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         raise
     # The plan kernels compile or load on first use: pay it here, not in the first request.
     warm_up_kernels()
+    warm_up_planner()  # the rollout kernel of POST /recommend's planner option
     try:
         advisor = Advisor(settings.rule_settings)
     except ValueError as err:

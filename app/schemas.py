@@ -92,7 +92,9 @@ def rfc3339(value: object) -> object:
 
 DateTime = Annotated[datetime, BeforeValidator(rfc3339)]
 Decision = Literal["accepted", "rejected", "modified"]
-RecommendedSource = Literal["model", "baseline"]
+RecommendedSource = Literal["model", "baseline", "planner"]
+# A per-request planner of POST /recommend (docs/service.md, "The planner").
+PlannerName = Literal["rollout"]
 
 
 class _Body(BaseModel):
@@ -172,6 +174,13 @@ class RecommendRequest(_Body):
     thrust: Annotated[float, Field(ge=0.0, le=MAX_THRUST, allow_inf_nan=False), Number] | None = (
         Field(None, description="Mean cutterhead thrust (kN) of that stroke, for the record.")
     )
+    planner: PlannerName | None = Field(
+        None,
+        description="'rollout': at an entry state (some cutter at 0) the plan is chosen by the "
+        "rollout planner over sampled futures of the model's site (the answer's plan, with "
+        "`planner` saying why); elsewhere the model answers as without it. Default: the model "
+        "alone.",
+    )
 
     @field_validator("blocky_broken")
     @classmethod
@@ -238,6 +247,41 @@ class PlanValues(BaseModel):
     )
 
 
+class PlannerCandidate(BaseModel):
+    """One candidate plan of an entry, scored by the rollout planner on its sampled futures."""
+
+    name: str = Field(description="Its family: 'rule' (the rule's own plan), 'broken', ...")
+    replace: list[int]
+    advantage: float = Field(
+        description="Mean return over the rule's plan on the sampled futures (per episode)."
+    )
+    standard_error: float = Field(description="Standard error of that mean (paired futures).")
+
+
+class PlannerReport(BaseModel):
+    """What the rollout planner did for this request (null without `planner`)."""
+
+    name: PlannerName
+    entry: bool = Field(
+        description="Whether some cutter is at 0: only then does the planner choose the plan; "
+        "otherwise the model's answer is unchanged."
+    )
+    chosen: str | None = Field(description="The chosen candidate's family (null: no entry).")
+    overrules_rule: bool = Field(description="The chosen plan is not the rule's own.")
+    model_replace: list[int] | None = Field(
+        description="Cutters the model's own plan replaces at this entry (null: no entry)."
+    )
+    model_move: list[MoveSpec] | None = Field(
+        description="Cutters the model's own plan moves at this entry (null: no entry)."
+    )
+    candidates: list[PlannerCandidate] = Field(description="Every candidate (empty: no entry).")
+    settings: dict[str, float | int | str | list[float]] = Field(
+        description="futures, horizon, seed, terminal_price, margin_se, the rule it continues "
+        "with and the candidate families' horizons and levels."
+    )
+    seconds: float = Field(description="Time the planner took for this state.")
+
+
 class Baseline(PlanScore):
     policy: str = Field(description="The rule-based policy that made this plan.")
 
@@ -273,11 +317,16 @@ class Recommendation(BaseModel):
         "when the model's is unsafe, when the model scored below this rule on held-out "
         "episodes, when the critic values the rule's plan above the model's by more than the "
         "model's value_margin, or, for a model without values, when the rule's plan scores "
-        "more on this stroke and no held-out evaluation shows the model beating the rule)."
+        "more on this stroke and no held-out evaluation shows the model beating the rule); "
+        "'planner' with `\"planner\": \"rollout\"` at an entry state, where the plan is the "
+        "rollout planner's."
     )
     baseline: Baseline
     tbm_id: str | None
     stroke: int | None
+    planner: PlannerReport | None = Field(
+        None, description="The rollout planner's report, for a request with `planner`."
+    )
 
 
 class Evaluation(PlanScore):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -29,6 +30,12 @@ from app.schemas import (
     StrokeConflict,
 )
 from app.services.advisor import ScoredPlan, score_plan
+from app.services.planner import (
+    PlannerUnavailableError,
+    planned_advice,
+    planner_for,
+    report_of,
+)
 from app.services.registry import ModelRegistry, NoActiveModelError, UnknownModelError
 from tbmsim.actions import Plan, PlanError, moves_to_json
 from tbmsim.checkpoint import Checkpoint
@@ -247,6 +254,12 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         f"model {checkpoint.model_id}",
         services.registry,
     )
+    planner = None
+    if body.planner is not None:
+        try:
+            planner = planner_for(advisor, checkpoint)
+        except PlannerUnavailableError as err:
+            raise validation_error(("body", "planner"), str(err), "planner_unavailable") from None
     previous = None
     # The model (wear_last_stroke) or the baseline rule (wear forecast) may read the last
     # stroke's wear, which needs what this machine's cutters looked like after it.
@@ -256,6 +269,14 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
     ):
         previous = await _previous_state(services.database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
+    planned = None
+    if planner is not None:
+        # docs/service.md, "The planner": at an entry state the planner's plan is the answer's
+        # (its rollouts run in a worker thread, off the event loop); elsewhere nothing changes.
+        plan_it = functools.partial(
+            planned_advice, advisor, checkpoint, planner, advice, life, body.blocky_broken, previous
+        )
+        advice, planned = plan_it() if life.min() > 0.0 else await run_in_threadpool(plan_it)
     q_value = advice.q_value
     warnings = list(advice.warnings)
     if q_value is not None and not math.isfinite(q_value):
@@ -308,6 +329,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         ),
         tbm_id=body.tbm_id,
         stroke=body.stroke,
+        planner=None if planned is None else report_of(planned),
         **fields,
     )
     # Stored with the row, so that a retry gets exactly this answer back.

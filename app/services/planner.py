@@ -1,0 +1,180 @@
+"""The per-request planner of ``POST /recommend`` (``"planner": "rollout"``).
+
+Where no cutter is at 0 the request takes the normal path: the advisor's answer is returned as
+it is, with a one-line report saying there was nothing to plan. At an entry state the rollout
+planner (:class:`tbmsim.planner.RolloutPlanner`, over the model's site and the rule the model is
+compared with) chooses among the entry's candidate plans by sampled futures, and its plan
+becomes the answer's plan (``recommended_source`` ``"planner"``), scored like any plan; the
+model's own plan, the rule's plan and the critic's values stay in the answer. The plan is a
+pure function of the state, the site and the planner's seed, so a retry or a second service
+gives the same one.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from app.services.advisor import Advice, Advisor, PlanValues, score_plan
+from tbmsim.actions import Plan, encode, moves_to_json
+from tbmsim.checkpoint import Checkpoint
+from tbmsim.planner import PlannerDecision, RolloutPlanner
+from tbmsim.policies import UrgencyRule
+
+__all__ = [
+    "PlannerUnavailableError",
+    "planned_advice",
+    "planner_for",
+    "report_of",
+    "warm_up_planner",
+]
+
+
+class PlannerUnavailableError(ValueError):
+    """The model's baseline rule is not one the planner can continue with (a 422 on
+    ``planner``)."""
+
+
+@dataclass(frozen=True)
+class Planned:
+    """The planner's part of one answer."""
+
+    entry: bool
+    decision: PlannerDecision | None
+    model_plan: Plan | None
+    seconds: float
+    settings: dict
+
+
+_LOCK = threading.Lock()
+# Per (checkpoint, advisor): the planner over the rule the advisor compares that model with.
+# Both objects are held here, so their ids cannot be reused while the entry exists.
+_PLANNERS: dict[tuple[int, int], tuple[Checkpoint, Advisor, RolloutPlanner]] = {}
+
+
+def planner_for(advisor: Advisor, checkpoint: Checkpoint) -> RolloutPlanner:
+    """The rollout planner of a served model (built once); PlannerUnavailableError when the
+    model's baseline rule is not the urgency rule, which the planner's rollouts continue with."""
+    key = (id(checkpoint), id(advisor))
+    known = _PLANNERS.get(key)
+    if known is not None and known[0] is checkpoint and known[1] is advisor:
+        return known[2]
+    rule = advisor.baseline_for(checkpoint)
+    if not isinstance(rule, UrgencyRule):
+        raise PlannerUnavailableError(
+            f"the rollout planner continues with the urgency rule; model "
+            f"{checkpoint.model_id}'s baseline rule is {rule.name}"
+        )
+    planner = RolloutPlanner(rule, checkpoint.site_config)
+    with _LOCK:
+        if len(_PLANNERS) >= 64:
+            _PLANNERS.clear()
+        _PLANNERS[key] = (checkpoint, advisor, planner)
+    return planner
+
+
+def warm_up_planner() -> None:
+    """Compile (or load from numba's cache) the rollout kernel before the first request."""
+    from tbmsim.config import SiteConfig
+    from tbmsim.policies import UrgencyRule
+
+    config = SiteConfig(cutterhead_diameter=2.0)
+    n = config.n_cutters
+    rule = UrgencyRule(wear=tuple([1e-3] * n))
+    life = np.ones(n)
+    life[0] = 0.0
+    RolloutPlanner(rule, config, futures=2, horizon=2).decide(life)
+
+
+def planned_advice(
+    advisor: Advisor,
+    checkpoint: Checkpoint,
+    planner: RolloutPlanner,
+    advice: Advice,
+    life: np.ndarray,
+    blocky_broken: Sequence[int],
+    previous_after: np.ndarray | None,
+) -> tuple[Advice, Planned]:
+    """The advisor's ``advice`` with the planner's plan put in at an entry state; unchanged,
+    with a report that nothing was planned, elsewhere."""
+    settings = planner.describe()
+    if life.min() > 0.0:
+        return advice, Planned(False, None, None, 0.0, settings)
+    start = time.perf_counter()
+    decision = planner.decide(life, advice.baseline.plan)
+    assert decision is not None  # a cutter is at 0
+    seconds = time.perf_counter() - start
+    config = checkpoint.site_config
+    scored = score_plan(life, decision.plan, blocky_broken, config)
+    model_plan = advice.model_plan.plan
+    warnings = list(scored.warnings)
+    if decision.plan != model_plan:
+        warnings.append(
+            f"the rollout planner's plan ({decision.name}, {planner.futures} sampled futures of "
+            f"{planner.horizon} strokes) is advised over the model's"
+        )
+    source = "planner"
+    if scored.warnings and not advice.baseline.warnings:
+        source = "baseline"
+        warnings.append("the rule-based plan passes the safety checks that this plan fails")
+    observation = checkpoint.observe(life, previous_after)
+    values = None
+    q_value = None
+    if checkpoint.advises_by_value:
+        q = checkpoint.plan_values(observation, [decision.plan, advice.baseline.plan, Plan()])
+        if q is not None and all(math.isfinite(v) for v in q):
+            values = PlanValues(q[0], q[1], q[2], float(checkpoint.manifest.value_margin))
+            q_value = values.model
+    if values is None:
+        q_value = checkpoint.q_value(observation, encode(decision.plan, checkpoint.n_cutters))
+    planned = replace(
+        advice,
+        model_plan=scored,
+        q_value=q_value,
+        warnings=warnings,
+        recommended_source=source,
+        values=values,
+    )
+    return planned, Planned(True, decision, model_plan, seconds, settings)
+
+
+def report_of(planned: Planned) -> dict:
+    """The answer's ``planner`` field."""
+    decision = planned.decision
+    if decision is None:
+        return {
+            "name": "rollout",
+            "entry": False,
+            "chosen": None,
+            "overrules_rule": False,
+            "model_replace": None,
+            "model_move": None,
+            "candidates": [],
+            "settings": planned.settings,
+            "seconds": 0.0,
+        }
+    model_plan = planned.model_plan if planned.model_plan is not None else Plan()
+    return {
+        "name": "rollout",
+        "entry": True,
+        "chosen": decision.name,
+        "overrules_rule": decision.overrules_rule,
+        "model_replace": list(model_plan.replace),
+        "model_move": moves_to_json(model_plan.moves),
+        "candidates": [
+            {
+                "name": c.candidate.name,
+                "replace": list(c.candidate.plan.replace),
+                "advantage": c.advantage,
+                "standard_error": c.standard_error,
+            }
+            for c in decision.candidates
+        ],
+        "settings": planned.settings,
+        "seconds": planned.seconds,
+    }
