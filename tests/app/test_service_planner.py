@@ -1,0 +1,118 @@
+"""``"planner": "rollout"`` on POST /recommend (issue 19, item 2; docs/service.md, "The
+planner")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from app_support import SMALL_N, full_life
+
+from tbmsim.actions import Plan
+
+# Cutters 7 and 30 at 0, some worn: an entry state of the default site.
+ENTRY = full_life(c7=0.0, c30=0.0, c31=0.04, c35=0.2, c38=0.08)
+HEALTHY = full_life(c7=0.3, c30=0.02, c35=0.5)
+VOLATILE = {"recommendation_id", "created_at", "planner"}
+
+
+def _post(client, life, **extra):
+    response = client.post("/recommend", json={"cutter_life": life, **extra})
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_at_an_entry_state_the_plan_is_the_planners(client):
+    plain = _post(client, ENTRY)
+    planned = _post(client, ENTRY, planner="rollout")
+    report = planned["planner"]
+    assert plain["planner"] is None
+    assert report["name"] == "rollout" and report["entry"] is True
+    assert planned["recommended_source"] == "planner"
+    names = [c["name"] for c in report["candidates"]]
+    assert names[0] == "rule" and report["chosen"] in names
+    chosen = report["candidates"][names.index(report["chosen"])]
+    assert planned["replace"] == chosen["replace"]
+    assert planned["move"] == []
+    assert {7, 30} <= set(planned["replace"])
+    Plan.build(replace=planned["replace"]).validate(len(ENTRY))
+    # The rule's candidate is the baseline's plan; the model's own plan is kept in the report.
+    assert report["candidates"][0]["replace"] == plain["baseline"]["replace"]
+    assert report["model_replace"] == plain["replace"]
+    assert report["overrules_rule"] == (report["chosen"] != "rule")
+    assert planned["baseline"] == plain["baseline"]
+    after = np.asarray(ENTRY)
+    after[planned["replace"]] = 1.0
+    assert planned["cutter_life_after"] == pytest.approx(after.tolist())
+    settings = report["settings"]
+    assert settings["futures"] >= 2 and settings["horizon"] >= 1
+    assert settings["rule"] == plain["baseline"]["policy"]
+
+
+def test_the_planners_answer_is_the_same_for_the_same_state(client):
+    first = _post(client, ENTRY, planner="rollout")
+    second = _post(client, ENTRY, planner="rollout")
+    assert first["replace"] == second["replace"]
+    assert first["planner"]["candidates"] == second["planner"]["candidates"]
+
+
+def test_where_no_cutter_is_at_zero_the_answer_is_the_models(client):
+    plain = _post(client, HEALTHY)
+    planned = _post(client, HEALTHY, planner="rollout")
+    assert {k: v for k, v in planned.items() if k not in VOLATILE} == {
+        k: v for k, v in plain.items() if k not in VOLATILE
+    }
+    assert planned["planner"]["entry"] is False
+    assert planned["planner"]["candidates"] == []
+    assert planned["planner"]["chosen"] is None
+
+
+def test_the_planner_serves_a_small_site_and_is_stored_and_replayed(client):
+    life = [1.0, 0.0, 0.3, 0.05, 0.9][:SMALL_N]
+    body = {"cutter_life": life, "model": "small-idle", "planner": "rollout",
+            "tbm_id": "TBM-P", "stroke": 1}
+    first = client.post("/recommend", json=body)
+    assert first.status_code == 200, first.text
+    assert 1 in first.json()["replace"]
+    again = client.post("/recommend", json=body)
+    assert again.status_code == 200
+    assert again.headers.get("Idempotent-Replayed") == "true"
+    assert again.json() == first.json()
+    # The same stroke without the option is another body: a 409, as for any other change.
+    del body["planner"]
+    assert client.post("/recommend", json=body).status_code == 409
+
+
+@pytest.mark.parametrize("value", ["bogus", "", 1, True, ["rollout"], {"name": "rollout"}])
+def test_a_bad_planner_value_is_a_422_naming_the_field(client, value):
+    response = client.post("/recommend", json={"cutter_life": ENTRY, "planner": value})
+    assert response.status_code == 422
+    locs = [error["loc"] for error in response.json()["detail"]]
+    assert ["body", "planner"] in locs
+
+
+def test_null_is_the_model_alone(client):
+    assert _post(client, ENTRY, planner=None)["planner"] is None
+
+
+def test_a_model_whose_rule_the_planner_cannot_continue_gets_a_422(make_client, tmp_path):
+    settings = tmp_path / "site_rules.yaml"
+    settings.write_text(
+        "best: threshold\nrules:\n  threshold:\n    params: {x: 0.0, k: 0, y: 0.5}\n",
+        encoding="utf-8",
+    )
+    client = make_client(rule_settings=settings)
+    response = client.post("/recommend", json={"cutter_life": HEALTHY, "planner": "rollout"})
+    assert response.status_code == 422
+    (error,) = response.json()["detail"]
+    assert error["loc"] == ["body", "planner"]
+    assert "urgency rule" in error["msg"] and "threshold" in error["msg"]
+
+
+def test_the_schema_states_the_option(client):
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    request = schemas["RecommendRequest"]["properties"]["planner"]
+    assert request["anyOf"] == [{"type": "string", "const": "rollout"}, {"type": "null"}]
+    answer = schemas["Recommendation"]["properties"]
+    assert answer["planner"]["anyOf"][0] == {"$ref": "#/components/schemas/PlannerReport"}
+    assert answer["recommended_source"]["enum"] == ["model", "baseline", "planner"]
+    assert "candidates" in schemas["PlannerReport"]["properties"]

@@ -1,0 +1,141 @@
+"""tbmsim.planner: the rollout planner of entry states (docs/agent.md 5.1 over the kernel)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tbmsim.actions import Plan
+from tbmsim.config import SiteConfig
+from tbmsim.env import CutterChangingEnv
+from tbmsim.evaluation import VALIDATION_SEED_BASE, evaluate
+from tbmsim.planner import PlannerPolicy, RolloutPlanner
+from tbmsim.policies import ThresholdRule, UrgencyRule, best_rule, mean_wear_per_stroke
+from tbmsim.rollout import sample_futures, urgency_rollout_returns
+
+# A small head whose cutters wear out in a few dozen strokes: many entries per short episode.
+TINY = SiteConfig(cutterhead_diameter=2.0, cutter_life=6_000, strokes_per_episode=150)
+
+
+def _entry_states(config: SiteConfig, rule, count: int, seed: int = 3) -> list[np.ndarray]:
+    env = CutterChangingEnv(config=config)
+    life, _ = env.reset(seed=seed)
+    states = []
+    while len(states) < count:
+        if life.min() <= 0:
+            states.append(np.asarray(life, dtype=np.float64).copy())
+        life, _, terminated, truncated, _ = env.step_plan(rule(life))
+        if terminated or truncated:
+            seed += 1
+            life, _ = env.reset(seed=seed)
+    return states
+
+
+def _tiny_rule() -> UrgencyRule:
+    return UrgencyRule.for_site(TINY, horizon=10, urgency=2, span_bonus=5)
+
+
+def test_the_choice_is_a_function_of_the_state_and_the_seed():
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    states = _entry_states(config, rule, 6)
+    first = RolloutPlanner(rule, config, futures=64, seed=7)
+    again = RolloutPlanner(rule, config, futures=64, seed=7)
+    for life in states:
+        a, b = first.decide(life), again.decide(life.copy())
+        assert a is not None and b is not None
+        assert a.plan == b.plan and a.chosen == b.chosen
+        assert [c.advantage for c in a.candidates] == [c.advantage for c in b.candidates]
+    # Another seed draws other futures: the advantages differ (the plans may agree).
+    other = RolloutPlanner(rule, config, futures=64, seed=8).decide(states[0])
+    assert [c.advantage for c in other.candidates[1:]] != [
+        c.advantage for c in first.decide(states[0]).candidates[1:]
+    ]
+
+
+def test_every_plan_is_valid_and_renews_every_cutter_at_zero():
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    planner = RolloutPlanner(rule, config, futures=32)
+    env = CutterChangingEnv(config=config)
+    for life in _entry_states(config, rule, 8):
+        decision = planner.decide(life)
+        assert decision is not None
+        assert decision.candidates[0].candidate.name == "rule"
+        assert decision.candidates[0].candidate.plan == rule(life)
+        assert decision.candidates[0].advantage == 0.0
+        assert decision.plan == decision.candidates[decision.chosen].candidate.plan
+        zeros = set(np.flatnonzero(life <= 0).tolist())
+        for scored in decision.candidates:
+            plan = scored.candidate.plan
+            plan.validate(config.n_cutters)
+            assert not plan.moves
+            assert zeros <= set(plan.replace)
+            assert np.isfinite(scored.advantage) and scored.standard_error >= 0
+        # The chosen plan beats the rule's by the margin on its own futures, or is the rule's.
+        chosen = decision.candidates[decision.chosen]
+        if decision.overrules_rule:
+            assert chosen.advantage > planner.margin_se * chosen.standard_error
+        env.reset(seed=0)
+        env.state = life.copy()
+        _, reward, *_ = env.step_plan(decision.plan)
+        assert np.isfinite(reward) and reward > 0
+
+
+def test_outside_entry_states_there_is_nothing_to_decide():
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    planner = RolloutPlanner(rule, config, futures=8)
+    life = np.full(config.n_cutters, 0.01)
+    assert planner.decide(life) is None
+    assert planner(life) == rule(life) == Plan()
+    policy = PlannerPolicy(planner, lambda obs: Plan.build(replace=[3]))
+    assert policy(life) == Plan.build(replace=[3])
+    assert policy.decisions == 0
+
+
+def test_the_planner_only_takes_the_urgency_rule_and_sane_settings():
+    config = SiteConfig()
+    with pytest.raises(TypeError, match="urgency rule"):
+        RolloutPlanner(ThresholdRule(), config)
+    rule = best_rule(config=config)
+    with pytest.raises(ValueError, match="futures"):
+        RolloutPlanner(rule, config, futures=1)
+    with pytest.raises(ValueError, match="margin_se"):
+        RolloutPlanner(rule, config, margin_se=-1)
+    with pytest.raises(ValueError, match="cutters"):
+        RolloutPlanner(rule, SiteConfig(cutterhead_diameter=2.0))
+
+
+def test_the_chosen_plan_is_no_worse_than_the_rules_on_fresh_futures():
+    """In expectation at each state: on 4000 futures the planner never saw, the chosen plan's
+    mean return is not below the rule's plan's by more than 3 standard errors."""
+    rule = _tiny_rule()
+    wear = mean_wear_per_stroke(TINY)
+    params = {"horizon": rule.horizon, "urgency": rule.urgency, "span_bonus": rule.span_bonus}
+    planner = RolloutPlanner(rule, TINY, futures=256, horizon=60)
+    rng = np.random.default_rng(12345)
+    overruled = 0
+    for life in _entry_states(TINY, rule, 25):
+        decision = planner.decide(life)
+        if not decision.overrules_rule:
+            continue
+        overruled += 1
+        masks = np.zeros((2, TINY.n_cutters), dtype=bool)
+        masks[0, list(decision.candidates[0].candidate.plan.replace)] = True
+        masks[1, list(decision.plan.replace)] = True
+        futures = sample_futures(TINY, rng, 4000, 60)
+        returns = urgency_rollout_returns(life, masks, futures, params, wear, TINY, 1.0)
+        gain = returns[1] - returns[0]
+        assert gain.mean() > -3 * gain.std(ddof=1) / np.sqrt(len(gain))
+    assert overruled > 0
+
+
+def test_on_a_tiny_site_the_planner_is_at_least_as_good_as_the_rule():
+    rule = _tiny_rule()
+    planner = PlannerPolicy(RolloutPlanner(rule, TINY, futures=128, horizon=60), rule)
+    episodes = 12
+    base = evaluate(rule, TINY, episodes=episodes, seed=VALIDATION_SEED_BASE)
+    planned = evaluate(planner, TINY, episodes=episodes, seed=VALIDATION_SEED_BASE)
+    assert planner.decisions > episodes
+    assert planned.reward.mean >= base.reward.mean
