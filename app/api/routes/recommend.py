@@ -238,6 +238,9 @@ async def _ledger(
 async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Any:
     advisor = services.advisor
     request = body.model_dump(mode="json")
+    if request.get("planner") is None:
+        # Stored as before the option existed, so a retry of an older stroke still matches.
+        del request["planner"]
     keyed = body.tbm_id is not None and body.stroke is not None
     # Before the model is resolved: a retry gets its stored answer even when the models served
     # have changed since.
