@@ -1,0 +1,502 @@
+"""The rollout planner of ``POST /recommend`` (``"planner": "rollout"``, issue 19, item 2):
+paired held-out comparison and latency.
+
+    python bench/planner.py compare [--episodes 100] [--seeds test|validation] [--workers 2]
+        [--futures K] [--horizon H] [--margin-se M] [--terminal-price P] [--seed S]
+        [--model critic-plan-0] [--out bench/results/planner_compare.json] [--doc docs/results.md]
+    python bench/planner.py latency [--states 300] [--rounds 3]
+        [--out bench/results/planner_latency.json]
+    python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
+
+``compare`` plays, on the same seeds (``tbmsim.evaluation.TEST_SEED_BASE`` by default), the
+model's site's best rule, the model alone and the planner policy the service answers with
+(the planner's plan where a cutter is at 0, the model's elsewhere:
+``tbmsim.planner.PlannerPolicy``), with ``--workers`` processes over the seeds; it writes every
+per-seed reward, the paired differences with 95% t intervals and the planner's time per
+decision, and with ``--doc`` rewrites the section between ``<!-- begin planner -->`` and
+``<!-- end planner -->``.
+
+``latency`` starts ``uvicorn app.main:app`` on loopback (one worker, the shipped models, a fresh
+SQLite database on ``/dev/shm`` so that no fsync is timed) and sends, from one keep-alive
+connection, states taken from rule episodes on validation seeds: entry states with
+``"planner": "rollout"``, and states with no cutter at 0 with and without the option, the three
+kinds taking turns ``--rounds`` times. Beside it, in this process, the planner's ``decide`` on
+the same entry states. The service's planner has the defaults of ``tbmsim.planner``. Targets
+(issue 19): p99 at most 1 s at an entry state, p50 at most 2 ms where no cutter is at 0. Nothing
+is asserted.
+
+``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing
+import os
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from serving import free_port, percentiles, post_bytes, read_response, stop, wait_ready  # noqa: E402
+
+from tbmsim.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
+from tbmsim.env import CutterChangingEnv  # noqa: E402
+from tbmsim.evaluation import (  # noqa: E402
+    TEST_SEED_BASE,
+    VALIDATION_SEED_BASE,
+    paired_interval,
+    run_episode,
+)
+from tbmsim.planner import (  # noqa: E402
+    DEFAULT_FUTURES,
+    DEFAULT_HORIZON,
+    PlannerPolicy,
+    RolloutPlanner,
+)
+
+SECTION = "planner"
+SEED_BASES = {"test": TEST_SEED_BASE, "validation": VALIDATION_SEED_BASE}
+
+
+def _model_folder(model: str) -> Path:
+    folder = Path(model)
+    if not folder.is_dir():
+        folder = ROOT / "models" / model
+    return folder
+
+
+def _baseline(checkpoint: Checkpoint):
+    """The rule the service compares the model with (and the planner continues with)."""
+    from app.services.advisor import Advisor
+
+    return Advisor().baseline_for(checkpoint)
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(model: str, settings: dict) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    checkpoint = load_checkpoint(_model_folder(model))
+    rule = _baseline(checkpoint)
+    _WORKER.update(
+        checkpoint=checkpoint,
+        rule=rule,
+        planner=RolloutPlanner(rule, checkpoint.site_config, **settings),
+        env=CutterChangingEnv(config=checkpoint.site_config),
+    )
+
+
+def _episode_figures(record) -> dict:
+    return {
+        "reward": record.total_reward,
+        "entries": record.entries,
+        "replaced": int(sum(map(len, record.replaced))),
+        "bearing_failures": int(record.bearing_failures),
+    }
+
+
+def _play_seed(seed: int) -> dict:
+    from trainer.evaluate import CheckpointPolicy
+
+    w = _WORKER
+    env = w["env"]
+    rule = run_episode(w["rule"], env, seed)
+    model = run_episode(CheckpointPolicy(w["checkpoint"]), env, seed)
+    policy = PlannerPolicy(w["planner"], CheckpointPolicy(w["checkpoint"]))
+    start = time.perf_counter()
+    planned = run_episode(policy, env, seed)
+    wall = time.perf_counter() - start
+    return {
+        "seed": seed,
+        "rule": _episode_figures(rule),
+        "model": _episode_figures(model),
+        "planner": {
+            **_episode_figures(planned),
+            "decisions": policy.decisions,
+            "overruled": policy.overruled,
+            "decision_seconds": policy.seconds,
+            "episode_seconds": wall,
+        },
+    }
+
+
+def _ci(p: dict) -> str:
+    return f"{p['mean']:+.3f} [{p['low']:+.3f}, {p['high']:+.3f}]"
+
+
+def compare(args: argparse.Namespace, command: str) -> dict:
+    settings = {
+        "futures": args.futures,
+        "horizon": args.horizon,
+        "seed": args.seed,
+        "terminal_price": args.terminal_price,
+        "margin_se": args.margin_se,
+    }
+    base = SEED_BASES[args.seeds]
+    seeds = list(range(base, base + args.episodes))
+    checkpoint = load_checkpoint(_model_folder(args.model))
+    rule = _baseline(checkpoint)
+    planner = RolloutPlanner(rule, checkpoint.site_config, **settings)
+    start = time.perf_counter()
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(
+        args.workers, initializer=_init_worker, initargs=(args.model, settings)
+    ) as pool:
+        rows = []
+        for row in pool.imap(_play_seed, seeds):
+            rows.append(row)
+            print(
+                f"seed {row['seed']}: rule {row['rule']['reward']:.3f} model "
+                f"{row['model']['reward']:.3f} planner {row['planner']['reward']:.3f} "
+                f"({row['planner']['episode_seconds']:.1f} s)",
+                flush=True,
+            )
+    wall = time.perf_counter() - start
+    reward = {k: np.array([r[k]["reward"] for r in rows]) for k in ("rule", "model", "planner")}
+    decision_s = np.concatenate([r["planner"]["decision_seconds"] for r in rows])
+    for r in rows:
+        del r["planner"]["decision_seconds"]
+
+    def mean_of(kind: str, key: str) -> float:
+        return float(np.mean([r[kind][key] for r in rows]))
+
+    return {
+        "command": command,
+        "created_at": datetime.now(UTC).replace(microsecond=0).isoformat(),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
+        "model": checkpoint.model_id,
+        "best_rule": rule.name,
+        "seeds": [seeds[0], seeds[-1]],
+        "seed_range": args.seeds,
+        "episodes": len(seeds),
+        "planner": planner.describe(),
+        "workers": args.workers,
+        "wall_seconds": wall,
+        "mean": {k: float(v.mean()) for k, v in reward.items()},
+        "planner_minus_rule": paired_interval(reward["planner"] - reward["rule"]),
+        "planner_minus_model": paired_interval(reward["planner"] - reward["model"]),
+        "model_minus_rule": paired_interval(reward["model"] - reward["rule"]),
+        "entries_per_episode": {k: mean_of(k, "entries") for k in reward},
+        "replaced_per_episode": {k: mean_of(k, "replaced") for k in reward},
+        "bearing_failures_per_episode": {k: mean_of(k, "bearing_failures") for k in reward},
+        "decisions": int(sum(r["planner"]["decisions"] for r in rows)),
+        "overruled": int(sum(r["planner"]["overruled"] for r in rows)),
+        "decision_seconds": {
+            "p50": float(np.percentile(decision_s, 50)),
+            "p99": float(np.percentile(decision_s, 99)),
+            "max": float(decision_s.max()),
+            "mean": float(decision_s.mean()),
+        },
+        "per_seed": rows,
+    }
+
+
+def markdown(report: dict, latency: dict | None) -> str:
+    p = report["planner"]
+    m = report["mean"]
+    lines = [
+        f"<!-- begin {SECTION} -->",
+        "## An advisor that plans: the rollout planner (issue 19)",
+        "",
+        f"Written by `{report['command']}`; per-seed numbers in "
+        "[`bench/results/planner_compare.json`](../bench/results/planner_compare.json). "
+        f"{report['seed_range'].capitalize()} seeds {report['seeds'][0]}..{report['seeds'][1]} "
+        f"({report['episodes']} episodes), default site, paired per seed. The planner "
+        "([`tbmsim/planner.py`](../tbmsim/planner.py)) is what `POST /recommend` answers with "
+        '`"planner": "rollout"` (docs/service.md): at a state with a cutter at 0 it scores the '
+        "entry's candidate plans (the rule's own, renew the cutters at 0 alone, with those "
+        f"failing within {', '.join(f'{h:g}' for h in p['horizons'])} strokes at mean wear, "
+        f"with those failing within {', '.join(f'{h:g}' for h in p['span_horizons'])} inside "
+        f"the entry's span, with those below life {', '.join(f'{v:g}' for v in p['life_levels'])}"
+        f") by the return of \"candidate now, then the rule\" on K = {p['futures']} sampled "
+        f"futures of H = {p['horizon']} strokes (seed {p['seed']}, terminal price "
+        f"{p['terminal_price']:g}; a candidate overrules the rule's plan only when its mean "
+        f"advantage exceeds {p['margin_se']:g} standard errors); elsewhere the model answers.",
+        "",
+        "| policy | mean reward | entries / episode | cutters replaced / episode |",
+        "|---|---|---|---|",
+    ]
+    names = {
+        "planner": f"rollout planner (K={p['futures']}, H={p['horizon']}), "
+        f"`{report['model']}` elsewhere",
+        "model": f"default model `{report['model']}`",
+        "rule": f"best rule `{report['best_rule']}`",
+    }
+    for key, label in names.items():
+        lines.append(
+            f"| {label} | {m[key]:.2f} | {report['entries_per_episode'][key]:.1f} | "
+            f"{report['replaced_per_episode'][key]:.1f} |"
+        )
+    d = report["decision_seconds"]
+    lines += [
+        "",
+        "| paired, per episode | mean [95% CI] |",
+        "|---|---|",
+        f"| planner - best rule | {_ci(report['planner_minus_rule'])} |",
+        f"| planner - default model | {_ci(report['planner_minus_model'])} |",
+        f"| default model - best rule | {_ci(report['model_minus_rule'])} |",
+        "",
+        f"The planner decided {report['decisions']} entries and overruled the rule's plan at "
+        f"{report['overruled']}. Its time per decision inside the evaluation: p50 "
+        f"{d['p50'] * 1e3:.0f} ms, p99 {d['p99'] * 1e3:.0f} ms ({report['workers']} worker "
+        f"processes on the {report['machine']['cpus']} shared cores; the whole run "
+        f"{report['wall_seconds'] / 60:.1f} min).",
+    ]
+    if latency is not None:
+        e = latency["service"]["entry_planner"]
+        a = latency["service"]["no_entry_plain"]
+        b = latency["service"]["no_entry_planner"]
+        lines += [
+            "",
+            f"Latency (`{latency['command']}`, "
+            "[`bench/results/planner_latency.json`](../bench/results/planner_latency.json), "
+            f"{latency['created_at']}): `POST /recommend` through uvicorn, stored, at an entry "
+            f"state with the planner p50 {e['p50_ms']:.1f} ms, p99 {e['p99_ms']:.1f} ms "
+            f"(target: p99 at most 1 s); where no cutter is at 0 p50 {b['p50_ms']:.2f} ms with "
+            f"the option and {a['p50_ms']:.2f} ms without it, in the same rounds (target: at "
+            "most 2 ms, nothing added).",
+        ]
+    lines.append(f"<!-- end {SECTION} -->")
+    return "\n".join(lines) + "\n"
+
+
+def validation_table(paths: list[Path], command: str) -> str:
+    """The settings tried on validation seeds (``compare --seeds validation``), one row each."""
+    reports = []
+    for path in paths:
+        report = json.loads(path.read_text(encoding="utf-8"))
+        report["_file"] = path.name
+        reports.append(report)
+    reports.sort(
+        key=lambda r: (
+            r["planner"]["horizon"],
+            r["planner"]["terminal_price"],
+            r["planner"]["margin_se"],
+            r["planner"]["futures"],
+        )
+    )
+    lines = [
+        f"<!-- begin {SECTION}-validation -->",
+        "### Choosing the planner's settings on validation seeds",
+        "",
+        f"Written by `{command}`; each row is one `python bench/planner.py compare --seeds "
+        "validation ...` run (its command in its JSON), on the same validation seeds, paired "
+        "per seed; the test seeds above were run once, with the setting chosen here.",
+        "",
+        "| K futures | H strokes | terminal price | margin [se] | episodes | planner - best rule "
+        "(95% CI) | planner - default model (95% CI) | overruled / decided | decision p50 / p99 "
+        "[ms] | file |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in reports:
+        p = r["planner"]
+        d = r["decision_seconds"]
+        lines.append(
+            f"| {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | {p['margin_se']:g} "
+            f"| {r['episodes']} | {_ci(r['planner_minus_rule'])} | "
+            f"{_ci(r['planner_minus_model'])} | {r['overruled']} / {r['decisions']} | "
+            f"{d['p50'] * 1e3:.0f} / {d['p99'] * 1e3:.0f} | `{r['_file']}` |"
+        )
+    lines.append(f"<!-- end {SECTION}-validation -->")
+    return "\n".join(lines) + "\n"
+
+
+def write_section(path: Path, text: str, section: str = SECTION) -> None:
+    """Replace this report's marked section of ``path`` (or append it)."""
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    begin, end = f"<!-- begin {section} -->", f"<!-- end {section} -->"
+    if begin in old and end in old:
+        head, rest = old.split(begin, 1)
+        tail = rest.split(end, 1)[1].lstrip("\n")
+        new = head + text + tail
+    else:
+        new = old.rstrip("\n") + "\n\n" + text if old else text
+    path.write_text(new, encoding="utf-8")
+
+
+def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list]:
+    """Entry states and states with no cutter at 0, from rule episodes on validation seeds."""
+    rule = _baseline(checkpoint)
+    env = CutterChangingEnv(config=checkpoint.site_config)
+    entry, healthy = [], []
+    seed = VALIDATION_SEED_BASE
+    rng = np.random.default_rng(0)
+    while len(entry) < count or len(healthy) < count:
+        life, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            state = [round(float(v), 6) for v in life]
+            if min(state) <= 0.0:
+                if len(entry) < count:
+                    entry.append(state)
+            elif len(healthy) < count and rng.random() < 0.05:
+                healthy.append(state)
+            life, _, terminated, truncated, _ = env.step_plan(rule(life))
+            done = terminated or truncated
+        seed += 1
+    return entry, healthy
+
+
+async def _sequential(port: int, bodies: list[dict]) -> list[float]:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    times = []
+    try:
+        for body in bodies:
+            raw = post_bytes(port, "/recommend", body)
+            start = time.perf_counter()
+            writer.write(raw)
+            await writer.drain()
+            status, payload = await read_response(reader)
+            times.append(time.perf_counter() - start)
+            if status != 200:
+                raise RuntimeError(f"POST /recommend answered {status}: {payload[:300]!r}")
+    finally:
+        writer.close()
+    return times
+
+
+def latency(args: argparse.Namespace, command: str) -> dict:
+    import subprocess
+
+    checkpoint = load_checkpoint(_model_folder(args.model))
+    entry, healthy = _rule_states(checkpoint, args.states)
+    rule = _baseline(checkpoint)
+    planner = RolloutPlanner(rule, checkpoint.site_config)
+    planner.decide(np.asarray(entry[0]))
+    decide = []
+    for state in entry:
+        start = time.perf_counter()
+        planner.decide(np.asarray(state))
+        decide.append(time.perf_counter() - start)
+    work = Path(tempfile.mkdtemp(prefix="planner-bench-", dir="/dev/shm"))
+    port = free_port()
+    env = {
+        **os.environ,
+        "TBM_MODELS_DIR": str(_model_folder(args.model).parent),
+        "TBM_DATABASE_URL": f"sqlite:///{work / 'bench.sqlite'}",
+        "TBM_ACTIVE_MODEL": checkpoint.model_id,
+        "TBM_LOG_LEVEL": "WARNING",
+    }
+    env.pop("TBM_API_KEY", None)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(port), "--host",
+         "127.0.0.1", "--workers", "1", "--log-level", "warning", "--no-access-log"],
+        cwd=ROOT,
+        env=env,
+    )
+    kinds = {"entry_planner": [], "no_entry_plain": [], "no_entry_planner": []}
+    stroke = 0
+    try:
+        wait_ready(port, server, timeout=120.0)
+
+        def bodies(states: list, planner_on: bool) -> list[dict]:
+            nonlocal stroke
+            out = []
+            for state in states:
+                stroke += 1
+                body = {"cutter_life": state, "tbm_id": "BENCH", "stroke": stroke}
+                if planner_on:
+                    body["planner"] = "rollout"
+                out.append(body)
+            return out
+
+        # Warm-up (first requests pay imports and caches), not counted.
+        asyncio.run(_sequential(port, bodies(healthy[:20], False) + bodies(entry[:5], True)))
+        for _ in range(args.rounds):
+            kinds["no_entry_plain"] += asyncio.run(_sequential(port, bodies(healthy, False)))
+            kinds["no_entry_planner"] += asyncio.run(_sequential(port, bodies(healthy, True)))
+            kinds["entry_planner"] += asyncio.run(_sequential(port, bodies(entry, True)))
+    finally:
+        stop(server)
+    return {
+        "command": command,
+        "created_at": datetime.now(UTC).replace(microsecond=0).isoformat(),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average": list(os.getloadavg()),
+        },
+        "model": checkpoint.model_id,
+        "planner": planner.describe(),
+        "states": {"entry": len(entry), "no_entry": len(healthy), "rounds": args.rounds},
+        "decide_in_process": percentiles(decide),
+        "service": {kind: percentiles(times) for kind, times in kinds.items()},
+        "targets": {"entry_p99_ms": 1000.0, "no_entry_p50_ms": 2.0},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("compare", help="paired held-out comparison")
+    c.add_argument("--episodes", type=int, default=100)
+    c.add_argument("--seeds", choices=sorted(SEED_BASES), default="test")
+    c.add_argument("--workers", type=int, default=2)
+    c.add_argument("--futures", type=int, default=DEFAULT_FUTURES)
+    c.add_argument("--horizon", type=int, default=DEFAULT_HORIZON)
+    c.add_argument("--margin-se", type=float, default=2.0)
+    c.add_argument("--terminal-price", type=float, default=1.0)
+    c.add_argument("--seed", type=int, default=0, help="the planner's seed")
+    c.add_argument("--model", default="critic-plan-0", help="model id under models/ or a folder")
+    c.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_compare.json")
+    c.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json",
+                   help="latency JSON quoted in --doc's section when it exists")
+    c.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    lat = sub.add_parser("latency", help="latency of the planner option through uvicorn")
+    lat.add_argument("--states", type=int, default=300)
+    lat.add_argument("--rounds", type=int, default=3)
+    lat.add_argument("--model", default="critic-plan-0")
+    lat.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_latency.json")
+    table = sub.add_parser("table", help="markdown table of validation runs of compare")
+    table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
+    table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    args = parser.parse_args(argv)
+    command = "python bench/planner.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+    if args.command == "compare":
+        if args.episodes < 2:
+            parser.error("--episodes: at least 2 for a paired interval")
+        report = compare(args, command)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        quoted = None
+        if args.latency.is_file():
+            quoted = json.loads(args.latency.read_text(encoding="utf-8"))
+        text = markdown(report, quoted)
+        if args.doc is not None:
+            write_section(args.doc, text)
+        print(text)
+    elif args.command == "table":
+        files = []
+        for pattern in args.files:
+            # A quoted glob is expanded here, so that the command written stays short.
+            found = sorted(ROOT.glob(str(pattern))) if "*" in str(pattern) else [pattern]
+            files.extend(found)
+        text = validation_table(files, command)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-validation")
+        print(text)
+    else:
+        report = latency(args, command)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        print(json.dumps({k: v for k, v in report.items() if k != "command"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
