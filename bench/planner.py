@@ -19,8 +19,8 @@ decision, and with ``--doc`` rewrites the section between ``<!-- begin planner -
 ``latency`` starts ``uvicorn app.main:app`` on loopback (one worker, the shipped models, a fresh
 SQLite database on ``/dev/shm`` so that no fsync is timed) and sends, from one keep-alive
 connection, states taken from rule episodes on validation seeds: entry states with
-``"planner": "rollout"``, and states with no cutter at 0 with and without the option, the three
-kinds taking turns ``--rounds`` times. Beside it, in this process, the planner's ``decide`` on
+``"planner": "rollout"``, and states with no cutter at 0 each sent without and right after with
+the option, ``--rounds`` times. Beside it, in this process, the planner's ``decide`` on
 the same entry states. The service's planner has the defaults of ``tbmsim.planner``. Targets
 (issue 19): p99 at most 1 s at an entry state, p50 at most 2 ms where no cutter is at 0. Nothing
 is asserted.
@@ -62,6 +62,8 @@ from tbmsim.evaluation import (  # noqa: E402
 from tbmsim.planner import (  # noqa: E402
     DEFAULT_FUTURES,
     DEFAULT_HORIZON,
+    DEFAULT_MARGIN_SE,
+    DEFAULT_TERMINAL_PRICE,
     PlannerPolicy,
     RolloutPlanner,
 )
@@ -261,15 +263,27 @@ def markdown(report: dict, latency: dict | None) -> str:
         e = latency["service"]["entry_planner"]
         a = latency["service"]["no_entry_plain"]
         b = latency["service"]["no_entry_planner"]
+        entry_met = "met" if e["p99_ms"] <= 1000.0 else "**missed**"
+        if b["p50_ms"] <= 2.0:
+            normal = "met"
+        elif a["p50_ms"] > 2.0:
+            normal = "**missed** on this machine at this load, by the normal path itself"
+        else:
+            normal = "**missed**, by the option"
         lines += [
             "",
             f"Latency (`{latency['command']}`, "
             "[`bench/results/planner_latency.json`](../bench/results/planner_latency.json), "
             f"{latency['created_at']}): `POST /recommend` through uvicorn, stored, at an entry "
             f"state with the planner p50 {e['p50_ms']:.1f} ms, p99 {e['p99_ms']:.1f} ms "
-            f"(target: p99 at most 1 s); where no cutter is at 0 p50 {b['p50_ms']:.2f} ms with "
-            f"the option and {a['p50_ms']:.2f} ms without it, in the same rounds (target: at "
-            "most 2 ms, nothing added).",
+            f"(target: p99 at most 1 s, {entry_met}); where no cutter is at 0 p50 "
+            f"{b['p50_ms']:.2f} ms with the option and {a['p50_ms']:.2f} ms without it, each "
+            f"state sent both ways one after the other (target: at most 2 ms, {normal}); the "
+            "advisor's part in process, p50 "
+            f"{latency['advisor_no_entry']['with_planner']['p50_ms']:.3f} ms with the option's "
+            f"steps against {latency['advisor_no_entry']['plain']['p50_ms']:.3f} ms without. "
+            f"Load average {latency['machine']['load_average'][0]:.1f} on the "
+            f"{latency['machine']['cpus']} cores at the end of that run.",
         ]
     lines.append(f"<!-- end {SECTION} -->")
     return "\n".join(lines) + "\n"
@@ -352,6 +366,32 @@ def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list]:
     return entry, healthy
 
 
+def _advisor_path(checkpoint: Checkpoint, states: list, rounds: int) -> tuple[list, list]:
+    """Where no cutter is at 0, in this process: the advisor alone against the advisor and the
+    planner option's own steps (``planner_for``, ``planned_advice``, ``report_of``), taking
+    turns state by state."""
+    from app.services.advisor import Advisor
+    from app.services.planner import planned_advice, planner_for, report_of
+
+    advisor = Advisor()
+    lives = [np.asarray(state, dtype=np.float64) for state in states]
+    plain, planned = [], []
+    for _ in range(rounds + 1):
+        first, second = [], []
+        for life in lives:
+            start = time.perf_counter()
+            advisor.advise(checkpoint, life, [], None)
+            first.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            planner = planner_for(advisor, checkpoint)
+            advice = advisor.advise(checkpoint, life, [], None)
+            report_of(planned_advice(advisor, checkpoint, planner, advice, life, [], None)[1])
+            second.append(time.perf_counter() - start)
+        plain, planned = plain + first, planned + second
+    # The first round warms caches and is left out.
+    return plain[len(lives) :], planned[len(lives) :]
+
+
 async def _sequential(port: int, bodies: list[dict]) -> list[float]:
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     times = []
@@ -373,6 +413,9 @@ async def _sequential(port: int, bodies: list[dict]) -> list[float]:
 def latency(args: argparse.Namespace, command: str) -> dict:
     import subprocess
 
+    import torch
+
+    torch.set_num_threads(1)  # as the service (TBM_TORCH_THREADS=1)
     checkpoint = load_checkpoint(_model_folder(args.model))
     entry, healthy = _rule_states(checkpoint, args.states)
     rule = _baseline(checkpoint)
@@ -383,6 +426,7 @@ def latency(args: argparse.Namespace, command: str) -> dict:
         start = time.perf_counter()
         planner.decide(np.asarray(state))
         decide.append(time.perf_counter() - start)
+    advisor_plain, advisor_planner = _advisor_path(checkpoint, healthy, args.rounds)
     work = Path(tempfile.mkdtemp(prefix="planner-bench-", dir="/dev/shm"))
     port = free_port()
     env = {
@@ -418,8 +462,12 @@ def latency(args: argparse.Namespace, command: str) -> dict:
         # Warm-up (first requests pay imports and caches), not counted.
         asyncio.run(_sequential(port, bodies(healthy[:20], False) + bodies(entry[:5], True)))
         for _ in range(args.rounds):
-            kinds["no_entry_plain"] += asyncio.run(_sequential(port, bodies(healthy, False)))
-            kinds["no_entry_planner"] += asyncio.run(_sequential(port, bodies(healthy, True)))
+            # Each state with and without the option, one right after the other, so that both
+            # kinds meet the same moments of the shared cores.
+            mixed = [b for state in healthy for b in bodies([state], False) + bodies([state], True)]
+            times = asyncio.run(_sequential(port, mixed))
+            kinds["no_entry_plain"] += times[0::2]
+            kinds["no_entry_planner"] += times[1::2]
             kinds["entry_planner"] += asyncio.run(_sequential(port, bodies(entry, True)))
     finally:
         stop(server)
@@ -435,6 +483,10 @@ def latency(args: argparse.Namespace, command: str) -> dict:
         "planner": planner.describe(),
         "states": {"entry": len(entry), "no_entry": len(healthy), "rounds": args.rounds},
         "decide_in_process": percentiles(decide),
+        "advisor_no_entry": {
+            "plain": percentiles(advisor_plain),
+            "with_planner": percentiles(advisor_planner),
+        },
         "service": {kind: percentiles(times) for kind, times in kinds.items()},
         "targets": {"entry_p99_ms": 1000.0, "no_entry_p50_ms": 2.0},
     }
@@ -449,8 +501,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--workers", type=int, default=2)
     c.add_argument("--futures", type=int, default=DEFAULT_FUTURES)
     c.add_argument("--horizon", type=int, default=DEFAULT_HORIZON)
-    c.add_argument("--margin-se", type=float, default=2.0)
-    c.add_argument("--terminal-price", type=float, default=1.0)
+    c.add_argument("--margin-se", type=float, default=DEFAULT_MARGIN_SE)
+    c.add_argument("--terminal-price", type=float, default=DEFAULT_TERMINAL_PRICE)
     c.add_argument("--seed", type=int, default=0, help="the planner's seed")
     c.add_argument("--model", default="critic-plan-0", help="model id under models/ or a folder")
     c.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_compare.json")

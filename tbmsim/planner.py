@@ -16,9 +16,10 @@ the paired per-future differences, so that noise alone does not overrule the rul
 Outside entry states (no cutter at 0) the planner has nothing to decide: the rule does not enter
 there and :meth:`RolloutPlanner.decide` returns None at once.
 
-The defaults are the best setting of docs/agent.md, 5.1 (horizons 25/50/100/200, span horizons
-100/300, life level 0.5, terminal price 1, margin 2 se, H = 100) with more futures, which the
-kernel makes affordable (docs/results.md, "An advisor that plans").
+The candidate families are those of the best setting of docs/agent.md, 5.1 (horizons
+25/50/100/200, span horizons 100/300, life level 0.5); K = 512 futures of H = 100 strokes,
+terminal price 2 and a margin of 2 se were chosen on validation seeds among the settings
+docs/results.md lists ("Choosing the planner's settings on validation seeds").
 """
 
 from __future__ import annotations
@@ -38,14 +39,20 @@ from tbmsim.rollout import futures_rng, sample_futures, urgency_rollout_returns
 __all__ = [
     "DEFAULT_FUTURES",
     "DEFAULT_HORIZON",
+    "DEFAULT_MARGIN_SE",
+    "DEFAULT_TERMINAL_PRICE",
     "PlannedCandidate",
     "PlannerDecision",
     "PlannerPolicy",
     "RolloutPlanner",
 ]
 
-DEFAULT_FUTURES = 256
+# Chosen on validation seeds (docs/results.md, "Choosing the planner's settings"): the best mean
+# gain over the rule of the settings tried there.
+DEFAULT_FUTURES = 512
 DEFAULT_HORIZON = 100
+DEFAULT_TERMINAL_PRICE = 2.0
+DEFAULT_MARGIN_SE = 2.0
 
 
 @dataclass(frozen=True)
@@ -86,8 +93,8 @@ class RolloutPlanner:
         futures: int = DEFAULT_FUTURES,
         horizon: int = DEFAULT_HORIZON,
         seed: int = 0,
-        terminal_price: float = 1.0,
-        margin_se: float = 2.0,
+        terminal_price: float = DEFAULT_TERMINAL_PRICE,
+        margin_se: float = DEFAULT_MARGIN_SE,
         horizons: Sequence[float] = (25, 50, 100, 200),
         span_horizons: Sequence[float] = (100, 300),
         life_levels: Sequence[float] = (0.5,),
