@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from tbmsim.actions import Plan, encode_targets
+from tbmsim.actions import Plan
 from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.features import (
@@ -145,15 +145,16 @@ class Checkpoint:
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():
             action = self._networks.actor_forward(obs)[0].numpy()
-        low, high = self._action_low, self._action_high
         if self._networks.clip_actions:
-            action = np.clip(action, low, high)
-        else:
-            # SB3 maps a squashed (tanh) output back to the box with this float32 arithmetic;
-            # doing the same keeps the actions bit-identical, so no 0.9 threshold or argmax tie
-            # decodes differently from SB3's predict.
-            action = low + (0.5 * (action + 1.0) * (high - low))
-        return action.astype(np.float32)
+            return np.clip(action, self._action_low, self._action_high).astype(np.float32)
+        # SB3 maps a squashed (tanh) output back to the box [-1, 1] in float32 as
+        # low + 0.5 * (a + 1) * (high - low). Both products are exact (by 0.5, then by 2), so
+        # that is (a + 1) - 1 rounded as SB3 rounds it, done here in place on the fresh output:
+        # the actions stay bit-identical, so no 0.9 threshold or argmax tie decodes differently
+        # from SB3's predict.
+        np.add(action, 1.0, out=action)
+        np.subtract(action, 1.0, out=action)
+        return action
 
     @functools.cached_property
     def _action_low(self) -> np.ndarray:
@@ -193,16 +194,24 @@ class Checkpoint:
     def plan_values(self, observation: np.ndarray, plans: Sequence[Plan]) -> list[float] | None:
         """The first critic's Q(s, plan) for each plan, in the canonical encoding the recipe
         trained it in (:func:`tbmsim.actions.encode_targets`); None without a trained critic
-        or for a critic that scores states only (PPO, A2C)."""
-        nets = self._networks
-        if not self.manifest.critic_trained or not nets.critic_takes_action or not plans:
+        or for a critic that scores states only (PPO, A2C). Numpy with the first layer folded
+        (:class:`~tbmsim.checkpoint.networks.PlanCritic`): the torch module's values to float32
+        rounding."""
+        critic = self._networks.plan_critic
+        if not self.manifest.critic_trained or critic is None or not plans:
             return None
-        obs = self._tensor(observation, self.observation_size, "observation")
-        targets = np.stack([plan.to_targets(self.n_cutters) for plan in plans])
-        actions = torch.as_tensor(encode_targets(targets))
-        with torch.inference_mode():
-            values = nets.critic_forward(torch.cat([obs.expand(len(plans), -1), actions], dim=1))
-        return [float(v) for v in values.reshape(-1)]
+        n = self.n_cutters
+        acting = []
+        for plan in plans:
+            # Plan.to_targets' order: replacements first, a move of the same cutter over it.
+            targets = {i: i for i in plan.replace}
+            for move in plan.moves:
+                targets[move.source] = move.target
+            for cutter, target in targets.items():
+                if not (0 <= cutter < n and 0 <= target < n):
+                    raise ValueError(f"plan: cutter {cutter} -> {target} is outside 0..{n - 1}")
+            acting.append([cutter * n + target for cutter, target in targets.items()])
+        return [float(v) for v in critic.values(observation, acting)]
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:

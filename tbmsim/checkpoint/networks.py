@@ -5,21 +5,27 @@ keeps its deterministic actor and its first critic under its own names; :func:`b
 reads those layouts, checks every size against the manifest and returns the forward passes as
 bare tensor functions, which compute exactly what SB3's modules compute (same kernels, same
 float32 arithmetic), so a decoded plan never differs from SB3's ``predict``.
+
+Q of whole plans (:class:`PlanCritic`) is numpy over the same weights, with the critic's first
+layer folded around the plans' encoding: that encoding is -1 everywhere but one +1 per acting
+cutter, so the first layer is a constant plus a few of its columns. Equal to the module's
+values to float32 rounding, not bit for bit (the sums run in another order).
 """
 
 from __future__ import annotations
 
 import functools
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["PolicyNetworks", "TARGET_PREFIXES", "build_networks"]
+__all__ = ["PlanCritic", "PolicyNetworks", "TARGET_PREFIXES", "build_networks"]
 
 # SB3's target networks: not saved (not needed to act, and they would double the file).
 TARGET_PREFIXES = ("actor_target.", "critic_target.")
@@ -93,6 +99,66 @@ def _forward_steps(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
     return forward
 
 
+class PlanCritic:
+    """Q(s, plan) of a critic that takes the action, for plans in the canonical encoding
+    (:func:`tbmsim.actions.encode_targets`: +1 at ``cutter * n + target`` of each acting
+    cutter, -1 elsewhere), as numpy.
+
+    The service asks it for three plans on every request; torch's full first layer multiplies
+    the whole ``n*n`` encoding (1,681 values for 41 cutters) for each of them. Here the first
+    layer is ``W_obs @ obs + (b - W_act.sum(1)) + 2 * sum of W_act's columns of the acting
+    cutters``, the same function of the same float32 weights. The weights are copied and folded
+    when the checkpoint loads: a loaded checkpoint is for inference, its weights never change.
+    """
+
+    def __init__(self, layers: list[nn.Linear], activation: str, observation_size: int,
+                 n_cutters: int) -> None:
+        first = layers[0].weight.detach().numpy().astype(np.float64)
+        self.n_cutters = n_cutters
+        self.observation_size = observation_size
+        self._obs_weight_t = np.ascontiguousarray(first[:, :observation_size].T, dtype=np.float32)
+        acts = first[:, observation_size:]
+        # The encoding of "nothing acts" (-1 everywhere), summed in float64 once: 1,681 terms.
+        self._bias = (layers[0].bias.detach().numpy() - acts.sum(axis=1)).astype(np.float32)
+        # Row k: twice the column of encoding index k, what turning its -1 into +1 adds.
+        self._act_columns = np.ascontiguousarray(2.0 * acts.T, dtype=np.float32)
+        self._rest = [
+            (np.ascontiguousarray(layer.weight.detach().numpy().T), layer.bias.detach().numpy())
+            for layer in layers[1:]
+        ]
+        self._tanh = activation == "tanh"
+
+    def _activate(self, hidden: np.ndarray) -> np.ndarray:
+        if self._tanh:
+            return np.tanh(hidden, out=hidden)
+        return np.maximum(hidden, 0.0, out=hidden)
+
+    def values(self, observation: np.ndarray, acting: Sequence[Sequence[int]]) -> np.ndarray:
+        """Q for each plan, a plan given as its encoding indices (``cutter * n + target`` of
+        each acting cutter, each cutter at most once): float32, one per plan."""
+        obs = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if obs.shape[0] != self.observation_size:
+            raise ValueError(
+                f"observation: expected {self.observation_size} values, got {obs.shape[0]}"
+            )
+        base = obs @ self._obs_weight_t
+        base += self._bias
+        hidden = np.empty((len(acting), base.shape[0]), dtype=np.float32)
+        for row, indices in enumerate(acting):
+            if len(indices):
+                np.add(base, self._act_columns[list(indices)].sum(axis=0), out=hidden[row])
+            else:
+                hidden[row] = base
+        self._activate(hidden)
+        last = len(self._rest) - 1
+        for k, (weight_t, bias) in enumerate(self._rest):
+            hidden = hidden @ weight_t
+            hidden += bias
+            if k < last:
+                self._activate(hidden)
+        return hidden.reshape(-1)
+
+
 def _hidden_sizes(layers: list[nn.Linear]) -> list[int]:
     return [layer.out_features for layer in layers]
 
@@ -105,6 +171,8 @@ class PolicyNetworks:
     critic: nn.Module
     critic_takes_action: bool
     clip_actions: bool
+    plan_critic: PlanCritic | None = None
+    """Q of plans in numpy (:class:`PlanCritic`), for a critic that takes the action."""
     actor_forward: Callable[[torch.Tensor], torch.Tensor] = field(init=False)
     critic_forward: Callable[[torch.Tensor], torch.Tensor] = field(init=False)
 
@@ -178,4 +246,11 @@ def build_networks(
         )
     actor.eval()
     critic.eval()
-    return PolicyNetworks(actor, critic, takes_action, clip_actions=algorithm in ("PPO", "A2C"))
+    plan_critic = None
+    n_cutters = int(round(act_dim**0.5))
+    if takes_action and n_cutters * n_cutters == act_dim:
+        plan_critic = PlanCritic(critic_layers, act, obs_dim, n_cutters)
+    return PolicyNetworks(
+        actor, critic, takes_action, clip_actions=algorithm in ("PPO", "A2C"),
+        plan_critic=plan_critic,
+    )
