@@ -14,6 +14,7 @@ from sqlalchemy import Connection, Select, bindparam, func, select
 from sqlalchemy.orm import Session, aliased, selectinload
 
 from app.db.models import Feedback, Recommendation
+from app.db.session import Database
 from app.schemas import (
     FeedbackBrief,
     LifePoint,
@@ -58,24 +59,39 @@ def _latest_for_machine() -> Select[Any]:
 _LATEST_FOR_MACHINE = _latest_for_machine()
 
 
-def previous_life_after(
-    session: Session | Connection, tbm_id: str, n_cutters: int
-) -> np.ndarray | None:
+Reader = Session | Connection | Database
+"""Where a hot-path read runs: a session or connection of the caller's, or the database itself
+(:meth:`Database.first`, the cheapest way on SQLite)."""
+
+
+def _first(
+    reader: Reader, statement: Select[Any], params: dict[str, Any]
+) -> tuple[Any, ...] | None:
+    if isinstance(reader, Database):
+        return reader.first(statement, params)
+    row = reader.execute(statement, params).first()
+    return None if row is None else tuple(row)
+
+
+def previous_life_after(reader: Reader, tbm_id: str, n_cutters: int) -> np.ndarray | None:
     """Life of each cutter after what was done at the machine's last recommendation.
 
     What was done is the operator's ``performed`` plan when the latest feedback says
     'modified', nothing when it says 'rejected', else the recommended plan.
     """
-    last = session.execute(_LATEST_FOR_MACHINE, {"tbm_id": tbm_id}).first()
-    if last is None or len(last.cutter_life) != n_cutters:
+    last = _first(reader, _LATEST_FOR_MACHINE, {"tbm_id": tbm_id})
+    if last is None:
         return None
-    if last.decision == "rejected":
+    cutter_life, replace, move, decision, performed = last
+    if len(cutter_life) != n_cutters:
+        return None
+    if decision == "rejected":
         plan = Plan()
-    elif last.decision == "modified" and last.performed:
-        plan = plan_from_json(last.performed, "performed")
+    elif decision == "modified" and performed:
+        plan = plan_from_json(performed, "performed")
     else:
-        plan = plan_from_json({"replace": last.replace, "move": last.move}, "recommendation")
-    return apply_plan(np.asarray(last.cutter_life, dtype=np.float64), plan).state
+        plan = plan_from_json({"replace": replace, "move": move}, "recommendation")
+    return apply_plan(np.asarray(cutter_life, dtype=np.float64), plan).state
 
 
 def _ledger_position() -> Select[Any]:
@@ -115,9 +131,11 @@ class StoredStroke:
     answer: dict[str, Any] | None
 
 
-def ledger_position(session: Session | Connection, tbm_id: str, stroke: int) -> LedgerPosition:
-    row = session.execute(_LEDGER_POSITION, {"tbm_id": tbm_id, "stroke": stroke}).one()
-    return LedgerPosition(row.latest_stroke, row.stored_id)
+def ledger_position(reader: Reader, tbm_id: str, stroke: int) -> LedgerPosition:
+    row = _first(reader, _LEDGER_POSITION, {"tbm_id": tbm_id, "stroke": stroke})
+    assert row is not None  # a SELECT of two scalar subqueries has exactly one row
+    latest_stroke, stored_id = row
+    return LedgerPosition(latest_stroke, stored_id)
 
 
 def stored_stroke(

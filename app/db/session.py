@@ -23,7 +23,8 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Connection, Engine, create_engine, event, inspect, text
+from pydantic_core import to_json
+from sqlalchemy import Connection, Engine, Select, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -41,18 +42,36 @@ VERSION_TABLE = "tbm_alembic_version"
 LEGACY_VERSION_TABLE = "alembic_version"
 
 
+class JsonText(str):
+    """A value already encoded as JSON text (a response's bytes, decoded), stored in a JSON
+    column as it is instead of being encoded again."""
+
+
+def encode_json(value: Any) -> str:
+    """The JSON text of a JSON column's value: pydantic-core's encoder, a fifth of the CPU of
+    ``json.dumps`` on a stored recommendation (its answer, request and lives), which the
+    writer thread spends while the event loop waits for the GIL. Compact and UTF-8 as the
+    responses are; read back it is the same value (NaN and infinities too). A
+    :class:`JsonText` is stored as it is."""
+    if isinstance(value, JsonText):
+        return str.__str__(value)
+    return to_json(value).decode()
+
+
 def make_engine(url: str, sqlite_synchronous: str = "FULL") -> Engine:
     """An engine for ``url``; SQLite files get their folder created and the pragmas above."""
     if sqlite_synchronous not in SQLITE_SYNCHRONOUS:
         raise ValueError(f"sqlite_synchronous must be one of {SQLITE_SYNCHRONOUS}")
     parsed = make_url(url)
     if parsed.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True)
+        return create_engine(url, pool_pre_ping=True, json_serializer=encode_json)
     database = parsed.database
     if database and database != ":memory:" and not database.startswith("file:"):
         Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(
-        url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000, "check_same_thread": False}
+        url,
+        connect_args={"timeout": SQLITE_BUSY_TIMEOUT_MS / 1000, "check_same_thread": False},
+        json_serializer=encode_json,
     )
 
     @event.listens_for(engine, "connect")
@@ -97,6 +116,12 @@ class Database:
         self._write_engine = self.engine.execution_options(**{_WRITE_OPTION: True})
         self._single_read_engine = self.engine.execution_options(**{_SINGLE_READ_OPTION: True})
         self._read = sessionmaker(self.engine, expire_on_commit=False)
+        # first(): compiled statements, and each reading thread's own SQLite connection.
+        self._compiled_reads: dict[Select[Any], _CompiledRead] = {}
+        self._threads = threading.local()
+        self._thread_connections: list[Any] = []
+        self._thread_connections_lock = threading.Lock()
+        self._generation = 0
         self._write = sessionmaker(self._write_engine, expire_on_commit=False)
 
     @property
@@ -122,6 +147,44 @@ class Database:
         with self._single_read_engine.connect() as conn:
             yield conn
 
+    def first(self, statement: Select[Any], params: dict[str, Any]) -> tuple[Any, ...] | None:
+        """The first row of ONE read statement of the hot path (a tuple, None without one), its
+        values converted as SQLAlchemy converts them. On SQLite the compiled statement runs on
+        the calling thread's own driver connection, without a BEGIN (one snapshot): a pooled
+        checkout, the execute machinery and the reset on return cost ten times the indexed
+        read itself, and ``POST /recommend`` reads on the event loop. Elsewhere (PostgreSQL,
+        called from a worker thread) it is :meth:`single_read`."""
+        if self.backend != "sqlite":
+            with self.single_read() as conn:
+                row = conn.execute(statement, params).first()
+            return None if row is None else tuple(row)
+        compiled = self._compiled_reads.get(statement)
+        if compiled is None:
+            compiled = self._compiled_reads[statement] = _CompiledRead(statement, self.engine)
+        connection = self._thread_connection()
+        try:
+            row = connection.execute(compiled.sql, compiled.values(params)).fetchone()
+        except BaseException:
+            self._drop_thread_connection()
+            raise
+        return None if row is None else compiled.convert(row)
+
+    def _thread_connection(self) -> Any:
+        held = getattr(self._threads, "connection", None)
+        if held is not None and held[0] == self._generation:
+            return held[1]
+        # The pool's own connect (the pragmas of make_engine) and then the bare driver
+        # connection, kept by this thread until dispose().
+        fairy = self.engine.raw_connection()
+        with self._thread_connections_lock:
+            self._thread_connections.append(fairy)
+        self._threads.connection = (self._generation, fairy.driver_connection)
+        return fairy.driver_connection
+
+    def _drop_thread_connection(self) -> None:
+        # After an error the connection is not trusted again; the next read opens another.
+        self._threads.connection = None
+
     @property
     def write_lock(self) -> AbstractContextManager[Any]:
         """The lock every write transaction of this process holds on SQLite (a no-op on
@@ -143,7 +206,51 @@ class Database:
         migrate(self.engine)
 
     def dispose(self) -> None:
+        with self._thread_connections_lock:
+            held, self._thread_connections = self._thread_connections, []
+            self._generation += 1
+        for fairy in held:
+            try:
+                fairy.close()
+            except Exception:  # noqa: BLE001 - a broken connection is dropped either way
+                log.warning("closing a reading thread's SQLite connection failed", exc_info=True)
         self.engine.dispose()
+
+
+class _CompiledRead:
+    """A read statement compiled for SQLite: its SQL, its parameters in order and the
+    conversion of each result column (JSON, datetimes), as SQLAlchemy's execute does them."""
+
+    def __init__(self, statement: Select[Any], engine: Engine) -> None:
+        dialect = engine.dialect
+        compiled = statement.compile(dialect=dialect)
+        self.sql = compiled.string
+        self.names = list(compiled.positiontup or [])
+        bound = compiled.binds
+        # Values the statement carries itself (a LIMIT's), used where params do not name them.
+        self.own = {name: bound[name].effective_value for name in self.names
+                    if not bound[name].required}
+        self.bind_processors = [
+            bound[name].type.dialect_impl(dialect).bind_processor(dialect) for name in self.names
+        ]
+        self.result_processors = [
+            column.type.dialect_impl(dialect).result_processor(dialect, None)
+            for column in statement.selected_columns
+        ]
+
+    def values(self, params: dict[str, Any]) -> list[Any]:
+        own = self.own
+        out = []
+        for name, process in zip(self.names, self.bind_processors, strict=True):
+            value = params[name] if name in params else own[name]
+            out.append(value if process is None else process(value))
+        return out
+
+    def convert(self, row: tuple[Any, ...]) -> tuple[Any, ...]:
+        return tuple(
+            value if process is None else process(value)
+            for value, process in zip(row, self.result_processors, strict=True)
+        )
 
 
 def alembic_config() -> Config:

@@ -215,9 +215,12 @@ def test_previous_state_follows_the_operators_feedback(client):
         # No feedback: the recommended plan (replace cutter 4) was carried out.
         after = crud.previous_life_after(session, "H", SMALL_N)
         assert after.tolist() == [0.5, 0.5, 0.5, 0.5, 1.0]
+    # The route's own way, the database's hot-path read, gives the same.
+    assert crud.previous_life_after(database, "H", SMALL_N).tolist() == after.tolist()
     first = client.post("/feedback", json={"recommendation_id": rec, "decision": "rejected"})
     with database.reading() as session:
         assert crud.previous_life_after(session, "H", SMALL_N).tolist() == [0.5] * SMALL_N
+    assert crud.previous_life_after(database, "H", SMALL_N).tolist() == [0.5] * SMALL_N
     client.post(
         "/feedback",
         json={
@@ -233,6 +236,8 @@ def test_previous_state_follows_the_operators_feedback(client):
         ]
         assert crud.previous_life_after(session, "nobody", SMALL_N) is None
         assert crud.previous_life_after(session, "H", 41) is None
+    assert crud.previous_life_after(database, "H", SMALL_N).tolist() == [1.0, 0.5, 0.5, 1.0, 0.5]
+    assert crud.previous_life_after(database, "nobody", SMALL_N) is None
 
 
 class TestApiKey:

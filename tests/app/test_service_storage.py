@@ -6,6 +6,7 @@ under CI=true when it is not.
 
 from __future__ import annotations
 
+import json
 import sqlite3
 from concurrent.futures import ThreadPoolExecutor
 
@@ -71,6 +72,50 @@ def test_rows_round_trip_with_json_and_aware_times(storage_url):
             assert stored.baseline == {"a": [1, 2]} and stored.q_value is None
             assert stored.created_at.utcoffset().total_seconds() == 0
             assert len(stored.id) == 36
+    finally:
+        database.dispose()
+
+
+def test_json_columns_keep_their_values_and_encoded_text_is_stored_as_it_is(storage_url):
+    from app.db.session import JsonText, encode_json
+
+    odd = {"w": ["\u2192 \"x\"", "tab\there"], "f": [1e-05, 0.1 + 0.2, 1e300, -0.0], "n": None}
+    assert json.loads(encode_json(odd)) == odd
+    assert encode_json(JsonText('{"a": [1,  2]}')) == '{"a": [1,  2]}'
+    database = Database(storage_url)
+    try:
+        database.migrate()
+        with database.writing() as session:
+            session.add(_recommendation(id="odd", baseline=odd, answer=JsonText('{"k":[1,2.5]}')))
+        with database.reading() as session:
+            stored = session.get(Recommendation, "odd")
+            assert stored.baseline == odd
+            assert stored.answer == {"k": [1, 2.5]}
+    finally:
+        database.dispose()
+
+
+def test_the_hot_path_read_equals_a_connections(storage_url):
+    from app.db import crud
+
+    database = Database(storage_url)
+    try:
+        database.migrate()
+        with database.writing() as session:
+            for stroke in (3, 5):
+                session.add(_recommendation(tbm_id="L", stroke=stroke, cutter_life=[0.5, 0.0],
+                                            replace=[1]))
+        for tbm_id, stroke in (("L", 5), ("L", 4), ("L", 9), ("nobody", 1)):
+            with database.single_read() as conn:
+                expected = crud.ledger_position(conn, tbm_id, stroke)
+            assert crud.ledger_position(database, tbm_id, stroke) == expected
+        assert crud.ledger_position(database, "L", 5).latest_stroke == 5
+        assert crud.ledger_position(database, "L", 9).stored_id is None
+        assert crud.previous_life_after(database, "L", 2).tolist() == [0.5, 1.0]
+        assert crud.previous_life_after(database, "nobody", 2) is None
+        # After dispose() (a restart of the app in the same process) it reads again.
+        database.dispose()
+        assert crud.ledger_position(database, "L", 5).latest_stroke == 5
     finally:
         database.dispose()
 
