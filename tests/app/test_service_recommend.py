@@ -102,6 +102,12 @@ def test_baseline_is_the_best_rule_and_every_recommendation_is_stored(client):
         # The answer as sent, kept for a retry of (TBM-1, 12).
         assert row.answer == body
         assert row.created_at.tzinfo is not None
+    # Encoded once, as FastAPI encodes the response model: the schema's own JSON, byte for byte.
+    from app.schemas import Recommendation as RecommendationBody
+
+    assert response.headers["content-type"] == "application/json"
+    again = RecommendationBody.model_validate_json(response.content)
+    assert again.model_dump_json(by_alias=True).encode() == response.content
 
 
 def test_named_model_answers_with_its_own_site(client):

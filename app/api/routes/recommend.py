@@ -16,7 +16,7 @@ from app.api.deps import RecommendAccess, RecommendServicesDep, RegistryDep
 from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
-from app.db.session import Database
+from app.db.session import Database, JsonText
 from app.db.writer import StrokeTakenError
 from app.schemas import (
     Baseline,
@@ -115,8 +115,7 @@ def _scored_fields(
 
 
 def _read_previous(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
-    with database.single_read() as conn:
-        return crud.previous_life_after(conn, tbm_id, n_cutters)
+    return crud.previous_life_after(database, tbm_id, n_cutters)
 
 
 async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
@@ -177,8 +176,7 @@ def _read_ledger(
 ) -> Response | None:
     """The stored answer for a retry, a 409 for a different body or a stale stroke, or None:
     a new stroke, to be advised."""
-    with database.single_read() as conn:
-        position = crud.ledger_position(conn, tbm_id, stroke)
+    position = crud.ledger_position(database, tbm_id, stroke)
     if position.stored_id is None and (
         position.latest_stroke is None or stroke > position.latest_stroke
     ):
@@ -310,8 +308,11 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         stroke=body.stroke,
         **fields,
     )
-    # Stored with the row, so that a retry gets exactly this answer back.
-    row["answer"] = recommendation.model_dump(mode="json", by_alias=True)
+    # Encoded once, as FastAPI would encode the response model: the same bytes are the answer
+    # sent and the stored one (so that a retry gets exactly this answer back), and FastAPI
+    # neither validates nor encodes the returned Response again.
+    answer = Recommendation.__pydantic_serializer__.to_json(recommendation, by_alias=True)
+    row["answer"] = JsonText(answer.decode())
     try:
         pending = services.writer.submit(row)
         await services.writer.committed(pending)
@@ -324,7 +325,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         return stored
     except Exception as err:  # noqa: BLE001 - not stored means not answered
         raise _not_stored(err) from None
-    return recommendation
+    return Response(answer, media_type="application/json")
 
 
 def _not_stored(err: Exception) -> HTTPException:
