@@ -54,18 +54,10 @@ class RecommendServices:
     writer: RecommendationWriter
 
 
-async def get_recommend_services(request: Request) -> RecommendServices:
-    """All that ``POST /recommend`` needs in one dependency: FastAPI solves each dependency per
-    request (a recursive walk with its own bookkeeping), and the hot route had four."""
-    state = request.app.state
-    return RecommendServices(state.database, state.registry, state.advisor, state.writer)
-
-
 DatabaseDep = Annotated[Database, Depends(get_database)]
 WriterDep = Annotated[RecommendationWriter, Depends(get_writer)]
 RegistryDep = Annotated[ModelRegistry, Depends(get_registry)]
 AdvisorDep = Annotated[Advisor, Depends(get_advisor)]
-RecommendServicesDep = Annotated[RecommendServices, Depends(get_recommend_services)]
 
 api_key_header = APIKeyHeader(
     name="X-API-Key",
@@ -104,24 +96,42 @@ def _key_opens(settings: Settings, scope: str, presented: str | None) -> bool:
     return granted
 
 
+def _check_key(settings: Settings, scope: str, api_key: str | None) -> None:
+    if not keys_configured(settings):
+        return
+    # A wrong key is refused exactly like a missing one: 401, same body.
+    if not _key_opens(settings, scope, api_key):
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED,
+            detail="missing or wrong X-API-Key header",
+            headers={"WWW-Authenticate": "X-API-Key"},
+        )
+
+
 def _require(scope: str) -> Callable[..., Awaitable[None]]:
     async def require_key(
         settings: SettingsDep, api_key: Annotated[str | None, Security(api_key_header)]
     ) -> None:
-        if not keys_configured(settings):
-            return
-        # A wrong key is refused exactly like a missing one: 401, same body.
-        if not _key_opens(settings, scope, api_key):
-            raise HTTPException(
-                status.HTTP_401_UNAUTHORIZED,
-                detail="missing or wrong X-API-Key header",
-                headers={"WWW-Authenticate": "X-API-Key"},
-            )
+        _check_key(settings, scope, api_key)
 
     require_key.__name__ = f"require_{scope}_key"
     return require_key
 
 
+async def get_recommend_services(
+    request: Request, api_key: Annotated[str | None, Security(api_key_header)]
+) -> RecommendServices:
+    """All that ``POST /recommend`` needs in one dependency, the recommend key's check
+    included: FastAPI solves each dependency per request (a recursive walk with its own
+    bookkeeping, about 0.15 ms for the access check's three and this one), and this is the hot
+    route. The key is read through ``api_key_header``, so the spec declares it as for the
+    routes with ``RecommendAccess``."""
+    state = request.app.state
+    _check_key(state.settings, "recommend", api_key)
+    return RecommendServices(state.database, state.registry, state.advisor, state.writer)
+
+
+RecommendServicesDep = Annotated[RecommendServices, Depends(get_recommend_services)]
 RecommendAccess = Depends(_require("recommend"))
 FeedbackAccess = Depends(_require("feedback"))
 ReadAccess = Depends(_require("read"))

@@ -12,7 +12,7 @@ from fastapi import APIRouter, HTTPException, status
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import RecommendAccess, RecommendServicesDep, RegistryDep
+from app.api.deps import RecommendServicesDep, RegistryDep
 from app.api.errors import ConflictError, conflict_response, responses, validation_error
 from app.db import crud
 from app.db.models import new_recommendation_id, utc_now
@@ -205,7 +205,6 @@ async def _ledger(
     "/recommend",
     response_model=Recommendation,
     summary="The active (or named) model's plan for a cutterhead state, stored",
-    dependencies=[RecommendAccess],
     responses={
         200: {
             "description": "The recommendation, stored; for a retry of a stored (tbm_id, "
