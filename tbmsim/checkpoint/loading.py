@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,11 +58,12 @@ class Checkpoint:
 
     @property
     def observation_size(self) -> int:
-        return int(np.prod(self.manifest.observation_shape))
+        # math.prod, not np.prod: read on every predict, where numpy's costs 10 us.
+        return math.prod(self.manifest.observation_shape)
 
     @property
     def action_size(self) -> int:
-        return int(np.prod(self.manifest.action_shape))
+        return math.prod(self.manifest.action_shape)
 
     @property
     def observer(self) -> Observer:
