@@ -267,8 +267,8 @@ class Advisor:
             observation = checkpoint.observe(life, previous_after, rule_plan=rule_plan)
         else:
             observation = checkpoint.observe(life, previous_after)
-        action = checkpoint.predict(observation)
-        decoded = decode(action, checkpoint.n_cutters)
+        # The plan of checkpoint.predict's action, from the numpy actor (predict_plan).
+        action, decoded = checkpoint.predict_plan(observation)
         warnings: list[str] = []
         outward = [m for m in decoded.moves if m.outward]
         if outward:

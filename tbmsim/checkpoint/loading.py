@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from tbmsim.actions import Plan
+from tbmsim.actions import ACT_THRESHOLD, Plan, decode
 from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.features import (
@@ -30,7 +30,12 @@ from tbmsim.checkpoint.networks import PolicyNetworks, build_networks
 from tbmsim.config import ConfigError, SiteConfig, build_config
 from tbmsim.policies import make_rule
 
-__all__ = ["Checkpoint", "load_checkpoint", "scan_models"]
+__all__ = ["CLOSE_CALL", "Checkpoint", "load_checkpoint", "scan_models"]
+
+CLOSE_CALL = 1e-3
+"""How near the 0.9 threshold, or a row's best value to its second, the numpy actor's action
+must come for :meth:`Checkpoint.predict_plan` to ask torch: a hundred times the largest
+difference between the two seen on the shipped models (8e-6)."""
 
 
 @dataclass
@@ -157,6 +162,44 @@ class Checkpoint:
         np.add(action, 1.0, out=action)
         np.subtract(action, 1.0, out=action)
         return action
+
+    def predict_plan(self, observation: np.ndarray) -> tuple[np.ndarray, Plan]:
+        """The action and the plan it decodes to (:func:`tbmsim.actions.decode`, outward moves
+        kept), the plan always that of :meth:`predict`'s action.
+
+        The action comes from the numpy actor (:class:`~tbmsim.checkpoint.networks.NumpyActor`,
+        :meth:`predict`'s values to float32 rounding, a few 1e-6 at most on the shipped
+        models). Where a row of it is a close call, its largest value within
+        :data:`CLOSE_CALL` of the 0.9 threshold or of the row's second largest, that rounding
+        could decode otherwise: then the action is :meth:`predict`'s own (about 1 state in
+        300 of the benchmark's on the default model)."""
+        n = self.n_cutters
+        numpy_actor = self._networks.numpy_actor
+        if numpy_actor is None:
+            action = self.predict(observation)
+            return action, decode(action, n)
+        obs = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if obs.shape[0] != self.observation_size:
+            raise ValueError(f"observation: expected {self.observation_size} values, got "
+                             f"{obs.shape[0]}")
+        action = numpy_actor(obs)
+        if self._networks.clip_actions:
+            action = np.clip(action, self._action_low, self._action_high)
+        else:
+            np.add(action, 1.0, out=action)  # SB3's rescaling, as in predict
+            np.subtract(action, 1.0, out=action)
+        rows = action.reshape(n, n)
+        if n > 1:
+            top = np.partition(rows, -2, axis=1)
+            best, second = top[:, -1], top[:, -2]
+        else:  # one cutter: no second value to tie with
+            best, second = rows[:, 0], np.full(1, -np.inf, dtype=rows.dtype)
+        close = (np.abs(best - ACT_THRESHOLD) < CLOSE_CALL) | (
+            (best >= ACT_THRESHOLD - CLOSE_CALL) & (best - second < CLOSE_CALL)
+        )
+        if close.any() or not np.isfinite(best).all():
+            action = self.predict(observation)
+        return action, decode(action, n)
 
     @functools.cached_property
     def _action_low(self) -> np.ndarray:

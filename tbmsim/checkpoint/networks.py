@@ -6,10 +6,12 @@ reads those layouts, checks every size against the manifest and returns the forw
 bare tensor functions, which compute exactly what SB3's modules compute (same kernels, same
 float32 arithmetic), so a decoded plan never differs from SB3's ``predict``.
 
-Q of whole plans (:class:`PlanCritic`) is numpy over the same weights, with the critic's first
-layer folded around the plans' encoding: that encoding is -1 everywhere but one +1 per acting
-cutter, so the first layer is a constant plus a few of its columns. Equal to the module's
-values to float32 rounding, not bit for bit (the sums run in another order).
+For the service, two numpy forward passes over the same weights, equal to the modules' to
+float32 rounding, not bit for bit (the sums run in another order): the actor
+(:class:`NumpyActor`; on this machine OpenBLAS's matrix-vector product takes a third of the time
+of torch's MKL one for the 256 x 1,681 output layer), and Q of whole plans (:class:`PlanCritic`),
+with the critic's first layer folded around the plans' encoding: that encoding is -1 everywhere
+but one +1 per acting cutter, so the first layer is a constant plus a few of its columns.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["PlanCritic", "PolicyNetworks", "TARGET_PREFIXES", "build_networks"]
+__all__ = ["NumpyActor", "PlanCritic", "PolicyNetworks", "TARGET_PREFIXES", "build_networks"]
 
 # SB3's target networks: not saved (not needed to act, and they would double the file).
 TARGET_PREFIXES = ("actor_target.", "critic_target.")
@@ -97,6 +99,48 @@ def _forward_steps(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
         return x
 
     return forward
+
+
+class NumpyActor:
+    """The actor's forward pass (a Sequential of Linear, ReLU and Tanh) in numpy, float32 as the
+    module: its output to float32 rounding. The weights are copied, transposed, when the
+    checkpoint loads (a loaded checkpoint's weights never change)."""
+
+    def __init__(self, module: nn.Module) -> None:
+        self.steps: list[tuple[np.ndarray, np.ndarray] | str] = []
+
+        def flatten(part: nn.Module) -> None:
+            if isinstance(part, nn.Sequential):
+                for child in part:
+                    flatten(child)
+            elif isinstance(part, nn.Linear):
+                self.steps.append(
+                    (
+                        np.ascontiguousarray(part.weight.detach().numpy().T),
+                        part.bias.detach().numpy().copy(),
+                    )
+                )
+            elif isinstance(part, nn.ReLU):
+                self.steps.append("relu")
+            elif isinstance(part, nn.Tanh):
+                self.steps.append("tanh")
+            else:
+                raise ValueError(f"no numpy forward for {type(part).__name__}")
+
+        flatten(module)
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        hidden = np.asarray(observation, dtype=np.float32).reshape(-1)
+        for step in self.steps:
+            if step == "relu":
+                np.maximum(hidden, 0.0, out=hidden)
+            elif step == "tanh":
+                np.tanh(hidden, out=hidden)
+            else:
+                weight_t, bias = step
+                hidden = hidden @ weight_t
+                hidden += bias
+        return hidden
 
 
 class PlanCritic:
@@ -173,6 +217,8 @@ class PolicyNetworks:
     clip_actions: bool
     plan_critic: PlanCritic | None = None
     """Q of plans in numpy (:class:`PlanCritic`), for a critic that takes the action."""
+    numpy_actor: NumpyActor | None = None
+    """The actor in numpy (:class:`NumpyActor`)."""
     actor_forward: Callable[[torch.Tensor], torch.Tensor] = field(init=False)
     critic_forward: Callable[[torch.Tensor], torch.Tensor] = field(init=False)
 
@@ -252,5 +298,5 @@ def build_networks(
         plan_critic = PlanCritic(critic_layers, act, obs_dim, n_cutters)
     return PolicyNetworks(
         actor, critic, takes_action, clip_actions=algorithm in ("PPO", "A2C"),
-        plan_critic=plan_critic,
+        plan_critic=plan_critic, numpy_actor=NumpyActor(actor),
     )

@@ -1,8 +1,9 @@
-"""The plain forward passes of a checkpoint (``tbmsim.checkpoint.networks``): Q of whole plans in
-numpy with the critic's first layer folded around the plans' encoding equals the torch critic on
-the encoded plans to float32 rounding, and the actor's rescaling done in place is SB3's
-arithmetic bit for bit (``tests/app/test_service_values.py``: the advisor decides as with the
-torch critic)."""
+"""The plain forward passes of a checkpoint (``tbmsim.checkpoint.networks``): the numpy actor
+equals the torch actor to float32 rounding and its plans are always ``predict``'s (torch decides
+the close calls); Q of whole plans in numpy with the critic's first layer folded around the
+plans' encoding equals the torch critic on the encoded plans to float32 rounding; the actor's
+rescaling done in place is SB3's arithmetic bit for bit (``tests/app/test_service_values.py``:
+the advisor decides as with the torch critic)."""
 
 from __future__ import annotations
 
@@ -12,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from tbmsim.actions import Plan, encode_targets
+from tbmsim.actions import Plan, decode, encode_targets
 from tbmsim.checkpoint import load_checkpoint
-from tbmsim.checkpoint.loading import Checkpoint
-from tbmsim.checkpoint.networks import build_networks
+from tbmsim.checkpoint.loading import CLOSE_CALL, Checkpoint
+from tbmsim.checkpoint.networks import NumpyActor, build_networks
 
 torch.set_num_threads(1)
 
@@ -156,3 +157,58 @@ def test_the_defaults_predict_is_sb3s_rescaling_bit_for_bit(default_model):
         action = default_model.predict(observation)
         assert action.dtype == np.float32
         np.testing.assert_array_equal(action, expected)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+def test_numpy_actor_equals_the_torch_actor(activation):
+    obs_size, hidden = 2 * N, 16
+    networks = build_networks(
+        "TD3", activation, [hidden, hidden], [hidden, hidden], obs_size, N * N,
+        _weights(5, obs_size, N * N, hidden),
+    )
+    assert isinstance(networks.numpy_actor, NumpyActor)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        observation = rng.random(obs_size).astype(np.float32)
+        with torch.inference_mode():
+            expected = networks.actor_forward(torch.as_tensor(observation).unsqueeze(0))[0]
+        ours = networks.numpy_actor(observation)
+        assert ours.dtype == np.float32
+        np.testing.assert_allclose(ours, expected.numpy(), rtol=0, atol=1e-6)
+
+
+def test_the_defaults_numpy_plans_are_predicts(default_model):
+    n = default_model.n_cutters
+    states = _states(n, 400, seed=5) + [np.ones(n), np.zeros(n)]
+    for life in states:
+        observation = default_model.observe(life)
+        action, plan = default_model.predict_plan(observation)
+        expected = default_model.predict(observation)
+        assert plan == decode(expected, n)
+        np.testing.assert_allclose(action, expected, rtol=0, atol=1e-5)
+
+
+def test_a_close_call_is_decided_by_torch(default_model, monkeypatch):
+    n = default_model.n_cutters
+    observation = default_model.observe(_states(n, 1, seed=6)[0])
+    exact = default_model.predict(observation)
+    numpy_actor = default_model._networks.numpy_actor
+
+    def near(value: float):
+        def forward(obs):
+            out = numpy_actor(obs)
+            out[3 * n + 7] = value  # row 3's best, where the rounding could decide
+            return out
+
+        return forward
+
+    for value in (0.9 + CLOSE_CALL / 2, 0.9 - CLOSE_CALL / 2):
+        monkeypatch.setattr(default_model._networks, "numpy_actor", near(value))
+        action, plan = default_model.predict_plan(observation)
+        np.testing.assert_array_equal(action, exact)  # torch's own action
+        assert plan == decode(exact, n)
+    # Far from every decision the numpy action stands.
+    monkeypatch.setattr(default_model._networks, "numpy_actor", near(0.999))
+    action, _ = default_model.predict_plan(observation)
+    assert action[3 * n + 7] == pytest.approx(0.999, abs=1e-6)
+    assert not np.array_equal(action, exact)

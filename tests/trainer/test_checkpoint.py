@@ -88,6 +88,24 @@ def test_round_trip_predicts_like_sb3(trained, algorithm, small_site):
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_the_numpy_actors_plan_is_sb3s(trained, algorithm, small_site):
+    """The service's path (predict_plan: the numpy actor, torch at a close call) decodes every
+    state to the plan of SB3's own action; its action is SB3's to float32 rounding."""
+    from tbmsim.actions import decode
+
+    root, models = trained
+    model, _ = models[algorithm]
+    checkpoint = load_checkpoint(root / f"tiny-{algorithm.lower()}")
+    for obs in _observations(5):
+        observation = checkpoint.observe(obs)
+        action, plan = checkpoint.predict_plan(observation)
+        theirs, _ = model.predict(obs, deterministic=True)
+        assert plan == decode(theirs, 5)
+        assert action.dtype == np.float32
+        np.testing.assert_allclose(action, theirs, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_q_value_is_first_critic_or_value_net(trained, algorithm):
     root, models = trained
     model, checkpoint = models[algorithm]
