@@ -15,7 +15,8 @@ the same rounds and through the same uvicorn settings and client, a bare FastAPI
 no middleware) gets the same requests; the JSON reports both and their ratio. The client
 is a lean asyncio HTTP/1.1 loop in this process (it shares the 2 cores with the server; its own
 cost is in the numbers). In the same run it times the bare forward pass of the policy
-(``Checkpoint.predict`` under ``torch.inference_mode``), the whole advisor without HTTP or the
+(``Checkpoint.predict`` under ``torch.inference_mode``), the service's numpy path to the plan
+(``Checkpoint.predict_plan``), the whole advisor without HTTP or the
 database, Stable-Baselines3's ``predict``, an fsync and a bare SQLite commit on the database's
 disk. It checks that every request was stored.
 
@@ -81,13 +82,20 @@ def bare_forward(checkpoint: Checkpoint, lives: list[list[float]], rounds: int) 
     observations = [checkpoint.observe(np.asarray(life)) for life in lives]
     time_calls(checkpoint.predict, observations, 200)  # warm-up
     out = percentiles(time_calls(checkpoint.predict, observations, rounds))
+    # The service's own path to the plan: the numpy actor, torch at a close call.
+    time_calls(checkpoint.predict_plan, observations, 200)
+    plan_path = percentiles(time_calls(checkpoint.predict_plan, observations, rounds))
     advisor = Advisor()
     arrays = [np.asarray(life) for life in lives]
     time_calls(lambda life: advisor.advise(checkpoint, life, [], None), arrays, 100)
     advise = percentiles(
         time_calls(lambda life: advisor.advise(checkpoint, life, [], None), arrays, rounds // 2)
     )
-    result = {"checkpoint_predict": out, "advisor_without_http_or_db": advise}
+    result = {
+        "checkpoint_predict": out,
+        "checkpoint_predict_plan": plan_path,
+        "advisor_without_http_or_db": advise,
+    }
     try:
         from tbmsim.env import CutterChangingEnv
         from trainer.agents import rebuild_sb3_model
@@ -426,7 +434,8 @@ def main() -> int:
         )
     print(f"GET /healthz floor: p50 {floor['p50_ms']:.2f} ms, {floor['requests_per_s']:.0f} req/s")
     print(
-        f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us; advisor p50 "
+        f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us, predict_plan "
+        f"{bare['checkpoint_predict_plan']['p50_ms'] * 1000:.0f} us; advisor p50 "
         f"{bare['advisor_without_http_or_db']['p50_ms'] * 1000:.0f} us; stored {stored}/{sent}"
     )
     print(f"wrote {args.out}")
