@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,7 +14,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from tbmsim.actions import Plan, encode_targets
+from tbmsim.actions import ACT_THRESHOLD, Plan, decode
 from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.features import (
@@ -29,7 +30,12 @@ from tbmsim.checkpoint.networks import PolicyNetworks, build_networks
 from tbmsim.config import ConfigError, SiteConfig, build_config
 from tbmsim.policies import make_rule
 
-__all__ = ["Checkpoint", "load_checkpoint", "scan_models"]
+__all__ = ["CLOSE_CALL", "Checkpoint", "load_checkpoint", "scan_models"]
+
+CLOSE_CALL = 1e-3
+"""How near the 0.9 threshold, or a row's best value to its second, the numpy actor's action
+must come for :meth:`Checkpoint.predict_plan` to ask torch: a hundred times the largest
+difference between the two seen on the shipped models (8e-6)."""
 
 
 @dataclass
@@ -57,11 +63,12 @@ class Checkpoint:
 
     @property
     def observation_size(self) -> int:
-        return int(np.prod(self.manifest.observation_shape))
+        # math.prod, not np.prod: read on every predict, where numpy's costs 10 us.
+        return math.prod(self.manifest.observation_shape)
 
     @property
     def action_size(self) -> int:
-        return int(np.prod(self.manifest.action_shape))
+        return math.prod(self.manifest.action_shape)
 
     @property
     def observer(self) -> Observer:
@@ -145,15 +152,54 @@ class Checkpoint:
         obs = self._tensor(observation, self.observation_size, "observation")
         with torch.inference_mode():
             action = self._networks.actor_forward(obs)[0].numpy()
-        low, high = self._action_low, self._action_high
         if self._networks.clip_actions:
-            action = np.clip(action, low, high)
+            return np.clip(action, self._action_low, self._action_high).astype(np.float32)
+        # SB3 maps a squashed (tanh) output back to the box [-1, 1] in float32 as
+        # low + 0.5 * (a + 1) * (high - low). Both products are exact (by 0.5, then by 2), so
+        # that is (a + 1) - 1 rounded as SB3 rounds it, done here in place on the fresh output:
+        # the actions stay bit-identical, so no 0.9 threshold or argmax tie decodes differently
+        # from SB3's predict.
+        np.add(action, 1.0, out=action)
+        np.subtract(action, 1.0, out=action)
+        return action
+
+    def predict_plan(self, observation: np.ndarray) -> tuple[np.ndarray, Plan]:
+        """The action and the plan it decodes to (:func:`tbmsim.actions.decode`, outward moves
+        kept), the plan always that of :meth:`predict`'s action.
+
+        The action comes from the numpy actor (:class:`~tbmsim.checkpoint.networks.NumpyActor`,
+        :meth:`predict`'s values to float32 rounding, a few 1e-6 at most on the shipped
+        models). Where a row of it is a close call, its largest value within
+        :data:`CLOSE_CALL` of the 0.9 threshold or of the row's second largest, that rounding
+        could decode otherwise: then the action is :meth:`predict`'s own (about 1 state in
+        300 of the benchmark's on the default model)."""
+        n = self.n_cutters
+        numpy_actor = self._networks.numpy_actor
+        if numpy_actor is None:
+            action = self.predict(observation)
+            return action, decode(action, n)
+        obs = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if obs.shape[0] != self.observation_size:
+            raise ValueError(f"observation: expected {self.observation_size} values, got "
+                             f"{obs.shape[0]}")
+        action = numpy_actor(obs)
+        if self._networks.clip_actions:
+            action = np.clip(action, self._action_low, self._action_high)
         else:
-            # SB3 maps a squashed (tanh) output back to the box with this float32 arithmetic;
-            # doing the same keeps the actions bit-identical, so no 0.9 threshold or argmax tie
-            # decodes differently from SB3's predict.
-            action = low + (0.5 * (action + 1.0) * (high - low))
-        return action.astype(np.float32)
+            np.add(action, 1.0, out=action)  # SB3's rescaling, as in predict
+            np.subtract(action, 1.0, out=action)
+        rows = action.reshape(n, n)
+        if n > 1:
+            top = np.partition(rows, -2, axis=1)
+            best, second = top[:, -1], top[:, -2]
+        else:  # one cutter: no second value to tie with
+            best, second = rows[:, 0], np.full(1, -np.inf, dtype=rows.dtype)
+        close = (np.abs(best - ACT_THRESHOLD) < CLOSE_CALL) | (
+            (best >= ACT_THRESHOLD - CLOSE_CALL) & (best - second < CLOSE_CALL)
+        )
+        if close.any() or not np.isfinite(best).all():
+            action = self.predict(observation)
+        return action, decode(action, n)
 
     @functools.cached_property
     def _action_low(self) -> np.ndarray:
@@ -193,16 +239,24 @@ class Checkpoint:
     def plan_values(self, observation: np.ndarray, plans: Sequence[Plan]) -> list[float] | None:
         """The first critic's Q(s, plan) for each plan, in the canonical encoding the recipe
         trained it in (:func:`tbmsim.actions.encode_targets`); None without a trained critic
-        or for a critic that scores states only (PPO, A2C)."""
-        nets = self._networks
-        if not self.manifest.critic_trained or not nets.critic_takes_action or not plans:
+        or for a critic that scores states only (PPO, A2C). Numpy with the first layer folded
+        (:class:`~tbmsim.checkpoint.networks.PlanCritic`): the torch module's values to float32
+        rounding."""
+        critic = self._networks.plan_critic
+        if not self.manifest.critic_trained or critic is None or not plans:
             return None
-        obs = self._tensor(observation, self.observation_size, "observation")
-        targets = np.stack([plan.to_targets(self.n_cutters) for plan in plans])
-        actions = torch.as_tensor(encode_targets(targets))
-        with torch.inference_mode():
-            values = nets.critic_forward(torch.cat([obs.expand(len(plans), -1), actions], dim=1))
-        return [float(v) for v in values.reshape(-1)]
+        n = self.n_cutters
+        acting = []
+        for plan in plans:
+            # Plan.to_targets' order: replacements first, a move of the same cutter over it.
+            targets = {i: i for i in plan.replace}
+            for move in plan.moves:
+                targets[move.source] = move.target
+            for cutter, target in targets.items():
+                if not (0 <= cutter < n and 0 <= target < n):
+                    raise ValueError(f"plan: cutter {cutter} -> {target} is outside 0..{n - 1}")
+            acting.append([cutter * n + target for cutter, target in targets.items()])
+        return [float(v) for v in critic.values(observation, acting)]
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
