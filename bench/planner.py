@@ -89,7 +89,7 @@ def _baseline(checkpoint: Checkpoint):
 _WORKER: dict = {}
 
 
-def _init_worker(model: str, settings: dict) -> None:
+def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -100,6 +100,7 @@ def _init_worker(model: str, settings: dict) -> None:
         rule=rule,
         planner=RolloutPlanner(rule, checkpoint.site_config, **settings),
         env=CutterChangingEnv(config=checkpoint.site_config),
+        offer_model=offer_model,
     )
 
 
@@ -119,7 +120,9 @@ def _play_seed(seed: int) -> dict:
     env = w["env"]
     rule = run_episode(w["rule"], env, seed)
     model = run_episode(CheckpointPolicy(w["checkpoint"]), env, seed)
-    policy = PlannerPolicy(w["planner"], CheckpointPolicy(w["checkpoint"]))
+    policy = PlannerPolicy(
+        w["planner"], CheckpointPolicy(w["checkpoint"]), offer_elsewhere=w["offer_model"]
+    )
     start = time.perf_counter()
     planned = run_episode(policy, env, seed)
     wall = time.perf_counter() - start
@@ -149,15 +152,21 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "terminal_price": args.terminal_price,
         "margin_se": args.margin_se,
     }
+    if args.ground:
+        settings["ground"] = True
+    for key in ("horizons", "span_horizons", "life_levels", "fills"):
+        value = getattr(args, key)
+        if value is not None:
+            settings[key] = value
     base = SEED_BASES[args.seeds]
-    seeds = list(range(base, base + args.episodes))
+    seeds = list(range(base + args.offset, base + args.offset + args.episodes))
     checkpoint = load_checkpoint(_model_folder(args.model))
     rule = _baseline(checkpoint)
     planner = RolloutPlanner(rule, checkpoint.site_config, **settings)
     start = time.perf_counter()
     context = multiprocessing.get_context("spawn")
     with context.Pool(
-        args.workers, initializer=_init_worker, initargs=(args.model, settings)
+        args.workers, initializer=_init_worker, initargs=(args.model, settings, args.offer_model)
     ) as pool:
         rows = []
         for row in pool.imap(_play_seed, seeds):
@@ -186,7 +195,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "seeds": [seeds[0], seeds[-1]],
         "seed_range": args.seeds,
         "episodes": len(seeds),
-        "planner": planner.describe(),
+        "planner": {**planner.describe(), "offer_model": bool(args.offer_model)},
         "workers": args.workers,
         "wall_seconds": wall,
         "mean": {k: float(v.mean()) for k, v in reward.items()},
@@ -492,18 +501,35 @@ def latency(args: argparse.Namespace, command: str) -> dict:
     }
 
 
+def _floats(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+def _fills(text: str) -> list[tuple[float, float]]:
+    return [tuple(float(v) for v in pair.split(":")) for pair in text.split(",") if pair.strip()]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("compare", help="paired held-out comparison")
     c.add_argument("--episodes", type=int, default=100)
     c.add_argument("--seeds", choices=sorted(SEED_BASES), default="test")
+    c.add_argument("--offset", type=int, default=0, help="skip this many seeds of the range")
     c.add_argument("--workers", type=int, default=2)
     c.add_argument("--futures", type=int, default=DEFAULT_FUTURES)
     c.add_argument("--horizon", type=int, default=DEFAULT_HORIZON)
     c.add_argument("--margin-se", type=float, default=DEFAULT_MARGIN_SE)
     c.add_argument("--terminal-price", type=float, default=DEFAULT_TERMINAL_PRICE)
     c.add_argument("--seed", type=int, default=0, help="the planner's seed")
+    c.add_argument("--offer-model", action="store_true",
+                   help="the model's own plan is one more candidate at entries")
+    c.add_argument("--ground", action="store_true",
+                   help="futures start in the ground the last stroke's wear shows")
+    c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
+    c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
+    c.add_argument("--life-levels", type=_floats, default=None, help="e.g. 0.5")
+    c.add_argument("--fills", type=_fills, default=None, help="h:f pairs, e.g. 25:300,50:300")
     c.add_argument("--model", default="critic-plan-0", help="model id under models/ or a folder")
     c.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_compare.json")
     c.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json",

@@ -41,10 +41,19 @@ class Candidate:
 
 
 def family_names(
-    horizons: Sequence[float], span_horizons: Sequence[float], life_levels: Sequence[float]
+    horizons: Sequence[float],
+    span_horizons: Sequence[float],
+    life_levels: Sequence[float],
+    fills: Sequence[tuple[float, float]] = (),
 ) -> list[str]:
     """The names of :func:`candidate_plans`' families after the rule's own, in order."""
-    return list(_families(tuple(horizons), tuple(span_horizons), tuple(life_levels)).names)
+    return list(
+        _families(tuple(horizons), tuple(span_horizons), tuple(life_levels), _pairs(fills)).names
+    )
+
+
+def _pairs(fills: Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
+    return tuple((float(h), float(f)) for h, f in fills)
 
 
 @dataclass(frozen=True)
@@ -55,11 +64,15 @@ class _Families:
     horizons: np.ndarray  # (h, 1)
     span_horizons: np.ndarray  # (s, 1)
     life_levels: np.ndarray  # (l, 1)
+    fills: tuple[tuple[float, float], ...] = ()
 
 
 @functools.lru_cache(maxsize=64)
 def _families(
-    horizons: tuple[float, ...], span_horizons: tuple[float, ...], life_levels: tuple[float, ...]
+    horizons: tuple[float, ...],
+    span_horizons: tuple[float, ...],
+    life_levels: tuple[float, ...],
+    fills: tuple[tuple[float, float], ...] = (),
 ) -> _Families:
     def column(values: tuple[float, ...]) -> np.ndarray:
         array = np.asarray(values, dtype=np.float64).reshape(-1, 1)
@@ -71,8 +84,11 @@ def _families(
         + tuple(f"fails<{h:g}" for h in horizons)
         + tuple(f"span fails<{h:g}" for h in span_horizons)
         + tuple(f"life<{level:g}" for level in life_levels)
+        + tuple(f"fails<{h:g} fill<{f:g}" for h, f in fills)
     )
-    return _Families(names, column(horizons), column(span_horizons), column(life_levels))
+    return _Families(
+        names, column(horizons), column(span_horizons), column(life_levels), fills
+    )
 
 
 def candidate_plans(
@@ -82,15 +98,20 @@ def candidate_plans(
     horizons: Sequence[float] = (10, 25, 50, 100, 200),
     span_horizons: Sequence[float] = (100, 300),
     life_levels: Sequence[float] = (0.3, 0.5),
+    fills: Sequence[tuple[float, float]] = (),
 ) -> list[Candidate]:
     """Distinct plans for an entry: the rule's first, then renew the cutters at 0 alone, with
     every cutter failing within h strokes at mean wear (``horizons``), with those failing within
     h that lie inside the span the entry covers anyway (``span_horizons``: they add only the
-    small replacement penalty), and with every cutter below a life level (``life_levels``).
-    A family whose plan equals an earlier one is left out. Moves are not offered: a move costs
-    beta (0.65) of a cutter's weight against alpha (0.1) for a replacement and has never paid
-    in this site."""
-    families = _families(tuple(horizons), tuple(span_horizons), tuple(life_levels))
+    small replacement penalty), with every cutter below a life level (``life_levels``), and
+    for each pair (h, f) of ``fills`` with every cutter failing within h strokes and then every
+    cutter failing within f strokes inside the span those cover (the span the entry pays for
+    anyway, filled). A family whose plan equals an earlier one is left out. Moves are not
+    offered: a move costs beta (0.65) of a cutter's weight against alpha (0.1) for a
+    replacement and has never paid in this site."""
+    families = _families(
+        tuple(horizons), tuple(span_horizons), tuple(life_levels), _pairs(fills)
+    )
     life = np.asarray(life, dtype=np.float64)
     wear = np.asarray(wear, dtype=np.float64)
     n = len(life)
@@ -105,14 +126,25 @@ def candidate_plans(
     at_zero = np.flatnonzero(zero)
     lo, hi = (at_zero[0], at_zero[-1]) if at_zero.size else (0, n - 1)
     h, k = len(families.horizons), len(families.span_horizons)
-    masks = np.empty((1 + h + k + len(families.life_levels), n), dtype=bool)
+    levels = len(families.life_levels)
+    masks = np.empty((1 + h + k + levels + len(families.fills), n), dtype=bool)
     masks[0] = zero
     np.less(strokes_left, families.horizons, out=masks[1 : 1 + h])
     span = masks[1 + h : 1 + h + k]
     np.less(strokes_left, families.span_horizons, out=span)
     span[:, :lo] = False
     span[:, hi + 1 :] = False
-    np.less(life, families.life_levels, out=masks[1 + h + k :])
+    np.less(life, families.life_levels, out=masks[1 + h + k : 1 + h + k + levels])
+    for row, (soon, fill) in zip(masks[1 + h + k + levels :], families.fills, strict=True):
+        base = zero | (strokes_left < soon)
+        inside = np.flatnonzero(base)
+        np.less(strokes_left, fill, out=row)
+        if inside.size:
+            row[: inside[0]] = False
+            row[inside[-1] + 1 :] = False
+        else:
+            row[:] = False
+        row |= base
     masks |= zero
     out = [Candidate("rule", rule_plan)]
     rule_mask = np.zeros(n, dtype=bool)

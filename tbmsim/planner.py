@@ -30,11 +30,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tbmsim.actions import Plan
+from tbmsim.actions import Plan, decode
 from tbmsim.candidates import Candidate, candidate_plans
 from tbmsim.config import SiteConfig
 from tbmsim.policies import UrgencyRule
-from tbmsim.rollout import futures_rng, sample_futures, urgency_rollout_returns
+from tbmsim.rollout import (
+    futures_rng,
+    last_rotations,
+    sample_futures,
+    urgency_rollout_returns,
+)
 
 __all__ = [
     "DEFAULT_FUTURES",
@@ -98,6 +103,8 @@ class RolloutPlanner:
         horizons: Sequence[float] = (25, 50, 100, 200),
         span_horizons: Sequence[float] = (100, 300),
         life_levels: Sequence[float] = (0.5,),
+        fills: Sequence[tuple[float, float]] = (),
+        ground: bool = False,
     ) -> None:
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
@@ -122,6 +129,8 @@ class RolloutPlanner:
         self.horizons = tuple(float(h) for h in horizons)
         self.span_horizons = tuple(float(h) for h in span_horizons)
         self.life_levels = tuple(float(v) for v in life_levels)
+        self.fills = tuple((float(h), float(f)) for h, f in fills)
+        self.ground = bool(ground)
         self.wear = wear
         self._params = {
             "horizon": float(rule.horizon),
@@ -149,12 +158,24 @@ class RolloutPlanner:
             "horizons": list(self.horizons),
             "span_horizons": list(self.span_horizons),
             "life_levels": list(self.life_levels),
+            "fills": [list(pair) for pair in self.fills],
+            "ground": self.ground,
         }
 
-    def decide(self, life: np.ndarray, rule_plan: Plan | None = None) -> PlannerDecision | None:
+    def decide(
+        self,
+        life: np.ndarray,
+        rule_plan: Plan | None = None,
+        extra: Sequence[tuple[str, Plan]] = (),
+        previous: np.ndarray | None = None,
+    ) -> PlannerDecision | None:
         """The plan for an entry state with every candidate's advantage; None where no cutter is
         at 0 (nothing to decide). ``rule_plan``: the rule's plan for ``life`` when the caller
-        has it already."""
+        has it already; ``extra``: more (name, plan) candidates, such as the model's own plan,
+        scored by their replacements together with the cutters at 0 (moves are dropped), and
+        left out where they equal an earlier candidate; ``previous``: the life one stroke
+        before (the last observation), from which a planner with ``ground`` reads the ground
+        being bored (:func:`tbmsim.rollout.last_rotations`) and starts its futures there."""
         life = np.asarray(life, dtype=np.float64)
         if life.shape != (self.config.n_cutters,):
             raise ValueError(f"life must have {self.config.n_cutters} values")
@@ -163,16 +184,27 @@ class RolloutPlanner:
         if rule_plan is None:
             rule_plan = self.rule(life)
         candidates = candidate_plans(
-            life, rule_plan, self.wear, self.horizons, self.span_horizons, self.life_levels
+            life,
+            rule_plan,
+            self.wear,
+            self.horizons,
+            self.span_horizons,
+            self.life_levels,
+            self.fills,
         )
+        if extra:
+            candidates = _with_extra(candidates, life, extra)
         if len(candidates) == 1:
             only = PlannedCandidate(candidates[0], 0.0, 0.0)
             return PlannerDecision(rule_plan, 0, (only,))
         masks = np.zeros((len(candidates), self.config.n_cutters), dtype=np.bool_)
         for row, candidate in zip(masks, candidates, strict=True):
             row[list(candidate.plan.replace)] = True
+        rotations = None
+        if self.ground:
+            rotations = last_rotations(self.config, previous, life)
         futures = sample_futures(
-            self.config, futures_rng(self.seed, life), self.futures, self.horizon
+            self.config, futures_rng(self.seed, life), self.futures, self.horizon, rotations
         )
         returns = urgency_rollout_returns(
             life, masks, futures, self._params, self.wear, self.config, self.terminal_price
@@ -195,6 +227,20 @@ class RolloutPlanner:
         return self.rule(observation) if decision is None else decision.plan
 
 
+def _with_extra(
+    candidates: list[Candidate], life: np.ndarray, extra: Sequence[tuple[str, Plan]]
+) -> list[Candidate]:
+    seen = {tuple(c.plan.replace) for c in candidates}
+    zero = set(np.flatnonzero(life <= 0.0).tolist())
+    out = list(candidates)
+    for name, plan in extra:
+        replace = tuple(sorted(zero | set(plan.replace)))
+        if replace not in seen:
+            seen.add(replace)
+            out.append(Candidate(name, Plan.from_sorted(replace)))
+    return out
+
+
 class PlannerPolicy:
     """A policy that plans at entry states and follows ``elsewhere`` on every other stroke:
     what the service answers with ``"planner": "rollout"`` (the model's plan where no cutter is
@@ -205,24 +251,40 @@ class PlannerPolicy:
         planner: RolloutPlanner,
         elsewhere: Callable[[np.ndarray], Plan | np.ndarray],
         name: str | None = None,
+        *,
+        offer_elsewhere: bool = False,
     ) -> None:
+        """``offer_elsewhere``: at an entry, ``elsewhere``'s own plan is one more candidate
+        (named "model"), as the service offers the model's plan."""
         self.planner = planner
         self.elsewhere = elsewhere
+        self.offer_elsewhere = bool(offer_elsewhere)
         self.name = name or planner.name
         self.decisions = 0
         self.overruled = 0
         self.seconds: list[float] = []  # per decision
+        self._previous: np.ndarray | None = None
 
     def reset(self) -> None:
+        self._previous = None
         reset = getattr(self.elsewhere, "reset", None)
         if reset is not None:
             reset()
 
     def __call__(self, observation: np.ndarray) -> Plan | np.ndarray:
         start = time.perf_counter()
-        decision = self.planner.decide(observation)
-        if decision is None:
+        previous = self._previous
+        self._previous = np.array(observation, dtype=np.float64)
+        if np.min(observation) > 0.0:
             return self.elsewhere(observation)
+        extra: tuple[tuple[str, Plan], ...] = ()
+        if self.offer_elsewhere:
+            own = self.elsewhere(observation)
+            if not isinstance(own, Plan):
+                own = decode(np.asarray(own), self.planner.config.n_cutters)
+            extra = (("model", own),)
+        decision = self.planner.decide(observation, extra=extra, previous=previous)
+        assert decision is not None  # a cutter is at 0
         self.seconds.append(time.perf_counter() - start)
         self.decisions += 1
         self.overruled += decision.overrules_rule

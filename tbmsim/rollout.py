@@ -34,6 +34,8 @@ from tbmsim.geology import (
 __all__ = [
     "Futures",
     "futures_rng",
+    "ground_positions",
+    "last_rotations",
     "sample_futures",
     "urgency_rollout_returns",
 ]
@@ -66,9 +68,12 @@ class Futures:
         return self.rotations[:, :, None] * per_rotation[None, None, :]
 
 
-def _bounded_walks(rng: np.random.Generator, count: int, steps: int) -> np.ndarray:
-    """``count`` walks of :func:`tbmsim.geology.bounded_random_walk`, side by side (K, H)."""
-    x = rng.uniform(0.0, 1.0, size=count)
+def _bounded_walks(
+    rng: np.random.Generator, count: int, steps: int, start: np.ndarray | None = None
+) -> np.ndarray:
+    """``count`` walks of :func:`tbmsim.geology.bounded_random_walk`, side by side (K, H);
+    ``start``: where each walk is before its first step (None: uniform, as a fresh walk)."""
+    x = rng.uniform(0.0, 1.0, size=count) if start is None else np.asarray(start, dtype=float)
     moves = rng.uniform(-WALK_STEP, WALK_STEP, size=(count, steps))
     out = np.empty((count, steps))
     for s in range(steps):
@@ -78,15 +83,86 @@ def _bounded_walks(rng: np.random.Generator, count: int, steps: int) -> np.ndarr
     return out
 
 
+def last_rotations(
+    config: SiteConfig, previous: np.ndarray | None, life: np.ndarray
+) -> float | None:
+    """Cutterhead rotations of the stroke just bored, read from the wear it left: ``previous``
+    is the life before that stroke's plan (the last observation), ``life`` the life now. Only
+    cutters whose life went down and is not 0 count (a renewed cutter's went up, a broken or
+    worn-out one's is cut at 0); the median of their wear over their rolling distance per
+    rotation. None without a previous state or such a cutter."""
+    if previous is None:
+        return None
+    previous = np.asarray(previous, dtype=np.float64)
+    life = np.asarray(life, dtype=np.float64)
+    if previous.shape != life.shape:
+        return None
+    worn = (life > 0.0) & (life < previous)
+    if not worn.any():
+        return None
+    per_rotation = config.rolling_distances / config.cutter_life
+    return float(np.median((previous[worn] - life[worn]) / per_rotation[worn]))
+
+
+def _penetration(config: SiteConfig, jv_position: np.ndarray, ucs_position: np.ndarray):
+    jv = np.asarray(jv_position) * (config.jv_high - config.jv_low) + config.jv_low
+    ucs = config.ucs_center + np.asarray(ucs_position) * config.ucs_range
+    thrust = thrust_force(jv, config.cutterhead_diameter)
+    return penetration_rate(thrust, fpi_blocky(jv, ucs), config.cutterhead_diameter)
+
+
+def _bisect(increasing, target: float, size: int, steps: int = 40) -> np.ndarray:
+    """Where on [0, 1] the increasing function reaches ``target``, by bisection (vectorised)."""
+    lo, hi = np.zeros(size), np.ones(size)
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        low = increasing(mid) < target
+        lo, hi = np.where(low, mid, lo), np.where(low, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def ground_positions(
+    config: SiteConfig, rotations: float, uniform: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Walk positions (joint count, UCS; each 0..1) of ground that gives ``rotations`` per
+    stroke, one pair per value of ``uniform`` (0..1): eq. 1-3 inverted. Penetration rises with
+    Jv and falls with UCS; the UCS position is spread uniformly over the positions where some
+    joint count gives the penetration, the joint count is then the one that does (bisection).
+    Where no ground gives it, the nearest end."""
+    target = config.stroke_length * 1000.0 / rotations  # penetration, mm/rot
+    uniform = np.asarray(uniform, dtype=np.float64)
+    one = np.ones(1)
+    # Highest UCS position with p(Jv high, UCS) >= target; lowest with p(Jv low, UCS) <= target.
+    top = _bisect(lambda u: -_penetration(config, one, u), -target, 1)[0]
+    bottom = _bisect(lambda u: -_penetration(config, 0 * one, u), -target, 1)[0]
+    ucs = bottom + uniform * max(top - bottom, 0.0)
+    jv = _bisect(lambda x: _penetration(config, x, ucs), target, len(ucs))
+    return jv, ucs
+
+
 def sample_futures(
-    config: SiteConfig, rng: np.random.Generator, count: int, horizon: int
+    config: SiteConfig,
+    rng: np.random.Generator,
+    count: int,
+    horizon: int,
+    rotations: float | None = None,
 ) -> Futures:
-    """``count`` fresh geologies of ``horizon`` strokes from ``rng``: the walks start anew
-    (a planner does not know the ground it is in, only the cutter lives)."""
+    """``count`` geologies of ``horizon`` strokes from ``rng``. Without ``rotations`` the walks
+    start anew (the ground is unknown, only the cutter lives). With ``rotations``, the rotations
+    of the stroke just bored (:func:`last_rotations`), the walks start in ground that gives
+    them: the UCS walk where it may be (uniform), the joint-count walk where it then has to be
+    (:func:`ground_positions`); both go on from there. The past only, no foresight."""
     if count < 1 or horizon < 1:
         raise ValueError("count and horizon must be at least 1")
-    jv = _bounded_walks(rng, count, horizon) * (config.jv_high - config.jv_low) + config.jv_low
-    ucs = config.ucs_center + _bounded_walks(rng, count, horizon) * config.ucs_range
+    if rotations is None:
+        jv_walk = _bounded_walks(rng, count, horizon)
+        ucs_walk = _bounded_walks(rng, count, horizon)
+    else:
+        jv_start, ucs_start = ground_positions(config, rotations, rng.uniform(size=count))
+        jv_walk = _bounded_walks(rng, count, horizon, jv_start)
+        ucs_walk = _bounded_walks(rng, count, horizon, ucs_start)
+    jv = jv_walk * (config.jv_high - config.jv_low) + config.jv_low
+    ucs = config.ucs_center + ucs_walk * config.ucs_range
     fpi = fpi_blocky(jv, ucs)
     thrust = thrust_force(jv, config.cutterhead_diameter)
     penetration = penetration_rate(thrust, fpi, config.cutterhead_diameter)

@@ -106,7 +106,9 @@ def planned_advice(
     if life.min() > 0.0:
         return advice, Planned(False, None, None, 0.0, settings)
     start = time.perf_counter()
-    decision = planner.decide(life, advice.baseline.plan)
+    # The stored life after the last stroke's plan: a planner with ``ground`` reads from its
+    # wear the ground being bored (tbmsim.rollout.last_rotations); ignored otherwise.
+    decision = planner.decide(life, advice.baseline.plan, previous=previous_after)
     assert decision is not None  # a cutter is at 0
     seconds = time.perf_counter() - start
     config = checkpoint.site_config
