@@ -61,6 +61,7 @@ from tbmsim.evaluation import (  # noqa: E402
 )
 from tbmsim.planner import (  # noqa: E402
     DEFAULT_FUTURES,
+    DEFAULT_GROUND,
     DEFAULT_HORIZON,
     DEFAULT_MARGIN_SE,
     DEFAULT_TERMINAL_PRICE,
@@ -152,8 +153,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "terminal_price": args.terminal_price,
         "margin_se": args.margin_se,
     }
-    if args.ground:
-        settings["ground"] = True
+    settings["ground"] = bool(args.ground)
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -509,6 +509,179 @@ def _fills(text: str) -> list[tuple[float, float]]:
     return [tuple(float(v) for v in pair.split(":")) for pair in text.split(",") if pair.strip()]
 
 
+def _fraction(policy: np.ndarray, oracle: np.ndarray, rule: np.ndarray, resamples: int,
+              seed: int) -> dict:
+    """Fraction of the oracle's gap over the rule that a policy closes, paired per seed:
+    sum(policy - rule) / sum(oracle - rule), with a 95% percentile bootstrap over the seeds
+    (``resamples`` resamples from ``seed``) and, beside it, the delta method's interval."""
+    gain, gap = policy - rule, oracle - rule
+    n = len(gain)
+    ratio = float(gain.mean() / gap.mean())
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, n, size=(resamples, n))
+    boot = gain[picks].mean(axis=1) / gap[picks].mean(axis=1)
+    # Delta method: var(g/o) ~ (var g - 2 r cov(g, o) + r^2 var o) / (n o^2).
+    cov = np.cov(gain, gap, ddof=1)
+    var = (cov[0, 0] - 2 * ratio * cov[0, 1] + ratio**2 * cov[1, 1]) / (n * gap.mean() ** 2)
+    half = 1.959964 * float(np.sqrt(max(var, 0.0)))
+    return {
+        "fraction": ratio,
+        "bootstrap_low": float(np.percentile(boot, 2.5)),
+        "bootstrap_high": float(np.percentile(boot, 97.5)),
+        "delta_low": ratio - half,
+        "delta_high": ratio + half,
+        "gain_mean": float(gain.mean()),
+        "gap_mean": float(gap.mean()),
+        "n": n,
+        "resamples": resamples,
+        "bootstrap_seed": seed,
+    }
+
+
+def gap_report(args: argparse.Namespace, command: str) -> dict:
+    """The fraction of the oracle's gap each compare report's planner closes on the oracle's
+    seeds (``research/results/oracle_gap.json``), the rule's rewards checked to agree."""
+    oracle = json.loads(args.oracle.read_text(encoding="utf-8"))
+    by_seed = {r["seed"]: r for r in oracle["per_seed"]}
+    out = {
+        "command": command,
+        "created_at": datetime.now(UTC).replace(microsecond=0).isoformat(),
+        "oracle_file": str(args.oracle.relative_to(ROOT)) if args.oracle.is_absolute()
+        else str(args.oracle),
+        "oracle_seeds": [min(by_seed), max(by_seed)],
+        "policies": [],
+    }
+    for path in args.compare:
+        report = json.loads(path.read_text(encoding="utf-8"))
+        rows = [r for r in report["per_seed"] if r["seed"] in by_seed]
+        if len(rows) != len(by_seed):
+            raise SystemExit(f"{path}: has {len(rows)} of the oracle's {len(by_seed)} seeds")
+        rule = np.array([r["rule"]["reward"] for r in rows])
+        rule_oracle = np.array([by_seed[r["seed"]]["best_rule_reward"] for r in rows])
+        if np.max(np.abs(rule - rule_oracle)) > 1e-6:
+            raise SystemExit(f"{path}: the rule's rewards differ from the oracle file's")
+        oracle_reward = np.array([by_seed[r["seed"]]["reward"] for r in rows])
+        entry = {
+            "file": str(path.relative_to(ROOT)) if path.is_absolute() else str(path),
+            "compare_command": report["command"],
+            "planner": report["planner"],
+            "model": report["model"],
+            "best_rule": report["best_rule"],
+            "episodes": report["episodes"],
+            "seeds": report["seeds"],
+            "planner_minus_rule": report["planner_minus_rule"],
+            "planner_minus_model": report["planner_minus_model"],
+            "model_minus_rule": report["model_minus_rule"],
+            "decision_seconds": report["decision_seconds"],
+            "oracle_seeds_planner_minus_rule": paired_interval(
+                np.array([r["planner"]["reward"] for r in rows]) - rule
+            ),
+        }
+        for kind in ("planner", "model"):
+            policy = np.array([r[kind]["reward"] for r in rows])
+            entry[f"{kind}_gap_fraction"] = _fraction(
+                policy, oracle_reward, rule, args.resamples, args.bootstrap_seed
+            )
+        out["policies"].append(entry)
+    return out
+
+
+def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> str:
+    lines = [
+        f"<!-- begin {SECTION}-causal -->",
+        "## A causal planner that reads the ground (issue 19, item 3)",
+        "",
+        f"Written by `{report['command']}` from the `compare` runs it names (their commands "
+        "below) and the oracle's per-seed rewards "
+        f"([`{report['oracle_file']}`](../{report['oracle_file']})); "
+        "[`bench/results/planner_gap.json`](../bench/results/planner_gap.json). The fraction of "
+        "the gap closed is sum(policy - rule) / sum(oracle - rule) over the oracle's held-out "
+        f"seeds {report['oracle_seeds'][0]}..{report['oracle_seeds'][1]}, paired per seed; "
+        "its 95% interval is a percentile bootstrap over the seeds (the delta method's beside "
+        "it). The goal: at least a quarter.",
+        "",
+        "| planner | held-out run | fraction of the gap closed (bootstrap 95% CI) | delta "
+        "method | planner - rule on these seeds | planner - best rule, all seeds | planner - "
+        "default model, all seeds | decision p50 / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for e in report["policies"]:
+        f = e["planner_gap_fraction"]
+        p = e["planner"]
+        d = e["decision_seconds"]
+        label = (f"K={p['futures']}, H={p['horizon']}, terminal price {p['terminal_price']:g}, "
+                 f"margin {p['margin_se']:g} se, ground {'on' if p.get('ground') else 'off'}")
+        lines.append(
+            f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
+            f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
+            f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] | "
+            f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}] | "
+            f"{_ci(e['oracle_seeds_planner_minus_rule'])} | {_ci(e['planner_minus_rule'])} | "
+            f"{_ci(e['planner_minus_model'])} | {d['p50'] * 1e3:.0f} / {d['p99'] * 1e3:.0f} |"
+        )
+    m = report["policies"][-1]["model_gap_fraction"]
+    lines += [
+        "",
+        f"The default model `{report['policies'][-1]['model']}` alone closes {m['fraction']:.1%} "
+        f"[{m['bootstrap_low']:.1%}, {m['bootstrap_high']:.1%}] of it; the oracle is "
+        f"+{m['gap_mean']:.3f} per episode over the rule on these seeds. Decision times are "
+        "inside the evaluation (2 worker processes on the 2 shared cores).",
+    ]
+    if latency is not None:
+        e = latency["service"]["entry_planner"]
+        lines += [
+            "",
+            f"Through the service (`{latency['command']}`, "
+            "[`bench/results/planner_latency.json`](../bench/results/planner_latency.json), "
+            f"ground {'on' if latency['planner'].get('ground') else 'off'}, "
+            f"{latency['created_at']}): an entry state with the planner p50 {e['p50_ms']:.1f} ms,"
+            f" p99 {e['p99_ms']:.1f} ms (target p99 at most 1 s).",
+        ]
+    lines += [
+        "",
+        "### The settings tried on validation seeds",
+        "",
+        "Each row one `python bench/planner.py compare --seeds validation ...` run (its command "
+        "in its JSON; runs made before `ground` became the default had it off, and their "
+        "column says so), 40 validation seeds each, paired per seed with the row of the same "
+        "seeds without ground and with the old defaults (`base`). Chosen: the old defaults "
+        "with ground on; the held-out seeds were run once, with it.",
+        "",
+        "| file | seeds | ground | candidates | K | H | terminal price | margin [se] | model's "
+        "plan offered | planner - best rule | - base (95% CI) | decision p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
+    bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
+    for path, r in reports:
+        p = r["planner"]
+        base = bases.get(tuple(r["seeds"]))
+        versus = "-"
+        if base is not None and base is not r:
+            b = {x["seed"]: x["planner"]["reward"] for x in base["per_seed"]}
+            versus = _ci(paired_interval(np.array(
+                [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
+        rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
+            p.get("fills", []))
+        lines.append(
+            f"| `{path.name}` | {r['seeds'][0]}..{r['seeds'][1]} | "
+            f"{'on' if p.get('ground') else 'off'} | {'rich' if rich > 7 else 'default'} "
+            f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
+            f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
+            f"{_ci(r['planner_minus_rule'])} | {versus} | "
+            f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
+        )
+    lines += [
+        "",
+        "`rich` candidates: horizons 10, 25, 50, 75, 100, 150, 200, 300; span horizons 50, 100,"
+        " 200, 300, 500, 1000; life levels 0.3, 0.5, 0.7; and six filled spans (fails within h,"
+        " then inside their span every cutter failing within f: 10:100, 10:300, 25:100, "
+        "25:300, 50:300, 50:1000).",
+        f"<!-- end {SECTION}-causal -->",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -524,7 +697,7 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--seed", type=int, default=0, help="the planner's seed")
     c.add_argument("--offer-model", action="store_true",
                    help="the model's own plan is one more candidate at entries")
-    c.add_argument("--ground", action="store_true",
+    c.add_argument("--ground", action=argparse.BooleanOptionalAction, default=DEFAULT_GROUND,
                    help="futures start in the ground the last stroke's wear shows")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
     c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
@@ -540,6 +713,16 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument("--rounds", type=int, default=3)
     lat.add_argument("--model", default="critic-plan-0")
     lat.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_latency.json")
+    g = sub.add_parser("gap", help="fraction of the oracle's gap closed, from compare runs")
+    g.add_argument("compare", type=Path, nargs="+", help="compare JSON files (held-out)")
+    g.add_argument("--oracle", type=Path, default=ROOT / "research/results/oracle_gap.json")
+    g.add_argument("--validation", default="bench/results/planner_validation40*.json",
+                   help="glob of the validation runs to tabulate")
+    g.add_argument("--resamples", type=int, default=10000)
+    g.add_argument("--bootstrap-seed", type=int, default=0)
+    g.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_gap.json")
+    g.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json")
+    g.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
     table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
     table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
@@ -557,6 +740,17 @@ def main(argv: list[str] | None = None) -> int:
         text = markdown(report, quoted)
         if args.doc is not None:
             write_section(args.doc, text)
+        print(text)
+    elif args.command == "gap":
+        report = gap_report(args, command)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        quoted = None
+        if args.latency.is_file():
+            quoted = json.loads(args.latency.read_text(encoding="utf-8"))
+        text = gap_markdown(report, sorted(ROOT.glob(args.validation)), quoted)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-causal")
         print(text)
     elif args.command == "table":
         files = []

@@ -20,6 +20,15 @@ The candidate families are those of the best setting of docs/agent.md, 5.1 (hori
 25/50/100/200, span horizons 100/300, life level 0.5); K = 512 futures of H = 100 strokes,
 terminal price 2 and a margin of 2 se were chosen on validation seeds among the settings
 docs/results.md lists ("Choosing the planner's settings on validation seeds").
+
+With ``ground`` (the default since issue 19, item 3) the futures do not start in unknown ground:
+the wear of the stroke just bored (the life one stroke before, ``previous``, against the life
+now) gives that stroke's cutterhead rotations, hence its penetration, and the futures' walks
+start in ground that gives that penetration (:func:`tbmsim.rollout.ground_positions`). The
+ground drifts slowly (a walk step is 5% of its range), so it tells how likely blocky breaks
+and how fast the wear are in the next strokes: what a planner with foresight exploits, read
+from the past alone. Without a previous state (a first request, or every cutter renewed) the
+futures start anew as before.
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ from tbmsim.rollout import (
 
 __all__ = [
     "DEFAULT_FUTURES",
+    "DEFAULT_GROUND",
     "DEFAULT_HORIZON",
     "DEFAULT_MARGIN_SE",
     "DEFAULT_TERMINAL_PRICE",
@@ -58,6 +68,10 @@ DEFAULT_FUTURES = 512
 DEFAULT_HORIZON = 100
 DEFAULT_TERMINAL_PRICE = 2.0
 DEFAULT_MARGIN_SE = 2.0
+# Issue 19, item 3 (docs/results.md, "A causal planner that reads the ground"): futures that
+# start in the ground the last stroke's wear shows gain +0.05 per episode over fresh ones on 80
+# validation seeds; the other changes tried there gained nothing beyond noise.
+DEFAULT_GROUND = True
 
 
 @dataclass(frozen=True)
@@ -104,7 +118,7 @@ class RolloutPlanner:
         span_horizons: Sequence[float] = (100, 300),
         life_levels: Sequence[float] = (0.5,),
         fills: Sequence[tuple[float, float]] = (),
-        ground: bool = False,
+        ground: bool = DEFAULT_GROUND,
     ) -> None:
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
