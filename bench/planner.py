@@ -352,27 +352,31 @@ def write_section(path: Path, text: str, section: str = SECTION) -> None:
     path.write_text(new, encoding="utf-8")
 
 
-def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list]:
-    """Entry states and states with no cutter at 0, from rule episodes on validation seeds."""
+def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list, list]:
+    """Entry states, the state one stroke before each, and states with no cutter at 0, from
+    rule episodes on validation seeds."""
     rule = _baseline(checkpoint)
     env = CutterChangingEnv(config=checkpoint.site_config)
-    entry, healthy = [], []
+    entry, before, healthy = [], [], []
     seed = VALIDATION_SEED_BASE
     rng = np.random.default_rng(0)
     while len(entry) < count or len(healthy) < count:
         life, _ = env.reset(seed=seed)
         done = False
+        previous = None
         while not done:
             state = [round(float(v), 6) for v in life]
             if min(state) <= 0.0:
-                if len(entry) < count:
+                if len(entry) < count and previous is not None:
                     entry.append(state)
+                    before.append(previous)
             elif len(healthy) < count and rng.random() < 0.05:
                 healthy.append(state)
+            previous = state
             life, _, terminated, truncated, _ = env.step_plan(rule(life))
             done = terminated or truncated
         seed += 1
-    return entry, healthy
+    return entry, before, healthy
 
 
 def _advisor_path(checkpoint: Checkpoint, states: list, rounds: int) -> tuple[list, list]:
@@ -426,14 +430,14 @@ def latency(args: argparse.Namespace, command: str) -> dict:
 
     torch.set_num_threads(1)  # as the service (TBM_TORCH_THREADS=1)
     checkpoint = load_checkpoint(_model_folder(args.model))
-    entry, healthy = _rule_states(checkpoint, args.states)
+    entry, before, healthy = _rule_states(checkpoint, args.states)
     rule = _baseline(checkpoint)
     planner = RolloutPlanner(rule, checkpoint.site_config)
     planner.decide(np.asarray(entry[0]))
     decide = []
-    for state in entry:
+    for state, previous in zip(entry, before, strict=True):
         start = time.perf_counter()
-        planner.decide(np.asarray(state))
+        planner.decide(np.asarray(state), previous=np.asarray(previous))
         decide.append(time.perf_counter() - start)
     advisor_plain, advisor_planner = _advisor_path(checkpoint, healthy, args.rounds)
     work = Path(tempfile.mkdtemp(prefix="planner-bench-", dir="/dev/shm"))
@@ -477,7 +481,14 @@ def latency(args: argparse.Namespace, command: str) -> dict:
             times = asyncio.run(_sequential(port, mixed))
             kinds["no_entry_plain"] += times[0::2]
             kinds["no_entry_planner"] += times[1::2]
-            kinds["entry_planner"] += asyncio.run(_sequential(port, bodies(entry, True)))
+            # Each entry state right after the stroke before it (not timed, stored as the
+            # TBM's previous stroke): the planner reads the ground from that stroke's wear.
+            paired = [
+                b
+                for state, previous in zip(entry, before, strict=True)
+                for b in bodies([previous], False) + bodies([state], True)
+            ]
+            kinds["entry_planner"] += asyncio.run(_sequential(port, paired))[1::2]
     finally:
         stop(server)
     return {
@@ -625,7 +636,30 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         f"The default model `{report['policies'][-1]['model']}` alone closes {m['fraction']:.1%} "
         f"[{m['bootstrap_low']:.1%}, {m['bootstrap_high']:.1%}] of it; the oracle is "
         f"+{m['gap_mean']:.3f} per episode over the rule on these seeds. Decision times are "
-        "inside the evaluation (2 worker processes on the 2 shared cores).",
+        "inside the evaluation (2 worker processes at nice 19 on the 2 shared cores, beside "
+        "other work: their tail is the machine's load more than the planner's).",
+    ]
+    last = report["policies"][-1]["planner_gap_fraction"]
+    verdict = (
+        "reaches a quarter, and its interval's lower end does too"
+        if last["bootstrap_low"] >= 0.25
+        else "reaches a quarter on its mean, but its 95% interval still reaches below one"
+        if last["fraction"] >= 0.25
+        else "does not reach a quarter"
+    )
+    lines += [
+        "",
+        f"The last row is the planner's default: it {verdict}. What it changes: the futures "
+        "of the old planner started in unknown ground (fresh walks), which is what the oracle "
+        "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
+        "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
+        "stroke, so the stroke just bored tells most of it: its wear over each cutter's "
+        "rolling distance gives its rotations, hence its penetration, and the futures' walks "
+        "start in ground that gives that penetration (`tbmsim.rollout.last_rotations`, "
+        "`ground_positions`: the UCS walk spread over the positions that can give it, the "
+        "joint count solved for; blocky chance as the true ground's on nearly every stroke). "
+        "It reads the past only (the life one stroke before, the service's stored previous "
+        "stroke), never the episode's future.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]

@@ -116,3 +116,25 @@ def test_the_schema_states_the_option(client):
     assert answer["planner"]["anyOf"][0] == {"$ref": "#/components/schemas/PlannerReport"}
     assert answer["recommended_source"]["enum"] == ["model", "baseline", "planner"]
     assert "candidates" in schemas["PlannerReport"]["properties"]
+
+
+def test_with_a_stored_previous_stroke_the_planner_reads_the_ground(client):
+    """The default planner starts its futures in the ground the last stroke's wear shows
+    (tbmsim.rollout.last_rotations on the stored life after the last plan)."""
+    before = np.asarray(full_life(c7=0.01, c30=0.02, c31=0.05, c35=0.21, c38=0.09))
+    first = _post(client, before.tolist(), planner="rollout", tbm_id="TBM-G", stroke=1)
+    assert first["planner"]["settings"]["ground"]  # true (the schema gives numbers)
+    life = np.asarray(first["cutter_life_after"]) - 0.01
+    life[[7, 30]] = 0.0
+    life = np.clip(life, 0.0, 1.0)
+    planned = _post(client, life.tolist(), planner="rollout", tbm_id="TBM-G", stroke=2)
+    assert planned["planner"]["entry"] is True
+    assert {7, 30} <= set(planned["replace"])
+    # Without the stored stroke (no tbm_id) the futures start anew: still a valid entry plan.
+    fresh = _post(client, life.tolist(), planner="rollout")
+    assert {7, 30} <= set(fresh["replace"])
+    # Other futures: the candidates' advantages differ from those of the stored-stroke answer.
+    assert len(fresh["planner"]["candidates"]) > 1
+    assert [c["advantage"] for c in fresh["planner"]["candidates"]] != [
+        c["advantage"] for c in planned["planner"]["candidates"]
+    ]

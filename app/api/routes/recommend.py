@@ -273,11 +273,31 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         previous = await _previous_state(services.database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
     planned = None
+    planner_previous = previous
+    if (
+        planner is not None
+        and planner.ground
+        and previous is None
+        and body.tbm_id is not None
+        and life.min() <= 0.0
+    ):
+        # The planner reads the ground being bored from the last stroke's wear (docs/service.md,
+        # "The planner"); the model and the rule get what they got without it.
+        planner_previous = await _previous_state(
+            services.database, body.tbm_id, checkpoint.n_cutters
+        )
     if planner is not None:
         # docs/service.md, "The planner": at an entry state the planner's plan is the answer's
         # (its rollouts run in a worker thread, off the event loop); elsewhere nothing changes.
         plan_it = functools.partial(
-            planned_advice, advisor, checkpoint, planner, advice, life, body.blocky_broken, previous
+            planned_advice,
+            advisor,
+            checkpoint,
+            planner,
+            advice,
+            life,
+            body.blocky_broken,
+            planner_previous,
         )
         advice, planned = plan_it() if life.min() > 0.0 else await run_in_threadpool(plan_it)
     q_value = advice.q_value
