@@ -575,6 +575,7 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
         entry = {
             "file": str(path.relative_to(ROOT)) if path.is_absolute() else str(path),
             "compare_command": report["command"],
+            "compare_created_at": report["created_at"],
             "planner": report["planner"],
             "model": report["model"],
             "best_rule": report["best_rule"],
@@ -660,6 +661,15 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "joint count solved for; blocky chance as the true ground's on nearly every stroke). "
         "It reads the past only (the life one stroke before, the service's stored previous "
         "stroke), never the episode's future.",
+        "",
+        "What is left: most of the gap. On validation seeds richer candidate sets (23 "
+        "families, filled spans among them), a margin of 1 se, terminal price 3, H = 200, "
+        "K = 1024 and the model's own plan as a candidate moved the gain by less than their "
+        "noise (table below): the candidates and the estimates are not what limits it; the "
+        "rollouts' continuation (the rule after the first stroke, one step of policy "
+        "iteration) and the one-stroke reading of the ground (the UCS stays uncertain; the "
+        "service stores one previous stroke) are the next levers. Distilling the planner into "
+        "the TD3 actor was not tried.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]
@@ -686,6 +696,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
+    held_out_at = report["policies"][-1]["compare_created_at"]
     bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
     for path, r in reports:
         p = r["planner"]
@@ -697,8 +708,10 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
                 [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
         rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
             p.get("fills", []))
+        late = " (run after the held-out one: not used to choose)" if (
+            r["created_at"] > held_out_at) else ""
         lines.append(
-            f"| `{path.name}` | {r['seeds'][0]}..{r['seeds'][1]} | "
+            f"| `{path.name}`{late} | {r['seeds'][0]}..{r['seeds'][1]} | "
             f"{'on' if p.get('ground') else 'off'} | {'rich' if rich > 7 else 'default'} "
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
