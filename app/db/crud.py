@@ -46,6 +46,7 @@ def _latest_for_machine() -> Select[Any]:
             Recommendation.move,
             Feedback.decision,
             Feedback.performed,
+            Recommendation.stroke,
         )
         .outerjoin(Feedback, Feedback.id == latest_feedback)
         .where(Recommendation.tbm_id == bindparam("tbm_id"))
@@ -73,17 +74,23 @@ def _first(
     return None if row is None else tuple(row)
 
 
-def previous_life_after(reader: Reader, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+def previous_life_after(
+    reader: Reader, tbm_id: str, n_cutters: int, follows: int | None = None
+) -> np.ndarray | None:
     """Life of each cutter after what was done at the machine's last recommendation.
 
     What was done is the operator's ``performed`` plan when the latest feedback says
-    'modified', nothing when it says 'rejected', else the recommended plan.
+    'modified', nothing when it says 'rejected', else the recommended plan. ``follows``: the
+    stroke the new state is for; the last recommendation counts only when it is stroke
+    ``follows - 1`` (a reader of one stroke's wear must not take a gap for one slow stroke).
     """
     last = _first(reader, _LATEST_FOR_MACHINE, {"tbm_id": tbm_id})
     if last is None:
         return None
-    cutter_life, replace, move, decision, performed = last
+    cutter_life, replace, move, decision, performed, stroke = last
     if len(cutter_life) != n_cutters:
+        return None
+    if follows is not None and stroke != follows - 1:
         return None
     if decision == "rejected":
         plan = Plan()

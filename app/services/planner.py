@@ -99,16 +99,19 @@ def planned_advice(
     life: np.ndarray,
     blocky_broken: Sequence[int],
     previous_after: np.ndarray | None,
+    ground_previous: np.ndarray | None = None,
 ) -> tuple[Advice, Planned]:
     """The advisor's ``advice`` with the planner's plan put in at an entry state; unchanged,
-    with a report that nothing was planned, elsewhere."""
+    with a report that nothing was planned, elsewhere. ``previous_after``: what the model
+    observes of the last stroke (as the advisor got it); ``ground_previous``: the life after the
+    stroke just before this one, which a planner with ``ground`` reads the ground from."""
     settings = planner.describe()
     if life.min() > 0.0:
         return advice, Planned(False, None, None, 0.0, settings)
     start = time.perf_counter()
     # The stored life after the last stroke's plan: a planner with ``ground`` reads from its
     # wear the ground being bored (tbmsim.rollout.last_rotations); ignored otherwise.
-    decision = planner.decide(life, advice.baseline.plan, previous=previous_after)
+    decision = planner.decide(life, advice.baseline.plan, previous=ground_previous)
     assert decision is not None  # a cutter is at 0
     seconds = time.perf_counter() - start
     config = checkpoint.site_config

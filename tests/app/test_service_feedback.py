@@ -288,3 +288,15 @@ class TestApiKey:
         monkeypatch.setattr(hmac, "compare_digest", spy)
         locked.post("/models/reload", headers={"X-API-Key": "guess"})
         assert calls == [(b"guess", API_KEY.encode())]
+
+
+def test_previous_state_of_the_stroke_just_before(client):
+    """``follows``: the last recommendation counts only when it is the stroke just before (the
+    planner reads one stroke's wear from it)."""
+    from app.db import crud
+
+    _recommend(client, tbm_id="S", model="small-replace", stroke=4)
+    database = client.app.state.database
+    assert crud.previous_life_after(database, "S", SMALL_N, follows=5) is not None
+    assert crud.previous_life_after(database, "S", SMALL_N, follows=7) is None
+    assert crud.previous_life_after(database, "S", SMALL_N) is not None

@@ -138,3 +138,9 @@ def test_with_a_stored_previous_stroke_the_planner_reads_the_ground(client):
     assert [c["advantage"] for c in fresh["planner"]["candidates"]] != [
         c["advantage"] for c in planned["planner"]["candidates"]
     ]
+    # After a gap (stroke 5 follows the stored 2) the wear is of several strokes, not one: the
+    # ground is not read, and the futures are the fresh ones.
+    gap = _post(client, life.tolist(), planner="rollout", tbm_id="TBM-G", stroke=5)
+    assert [c["advantage"] for c in gap["planner"]["candidates"]] == [
+        c["advantage"] for c in fresh["planner"]["candidates"]
+    ]

@@ -121,17 +121,21 @@ def _scored_fields(
     }
 
 
-def _read_previous(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
-    return crud.previous_life_after(database, tbm_id, n_cutters)
+def _read_previous(
+    database: Database, tbm_id: str, n_cutters: int, follows: int | None = None
+) -> np.ndarray | None:
+    return crud.previous_life_after(database, tbm_id, n_cutters, follows)
 
 
-async def _previous_state(database: Database, tbm_id: str, n_cutters: int) -> np.ndarray | None:
+async def _previous_state(
+    database: Database, tbm_id: str, n_cutters: int, follows: int | None = None
+) -> np.ndarray | None:
     # The route runs on the event loop (see deps.py). A SQLite read is a local sub-millisecond
     # query, done in place; a server database answers over the network, so a worker thread
     # waits for it instead of the loop.
     if database.backend == "sqlite":
-        return _read_previous(database, tbm_id, n_cutters)
-    return await run_in_threadpool(_read_previous, database, tbm_id, n_cutters)
+        return _read_previous(database, tbm_id, n_cutters, follows)
+    return await run_in_threadpool(_read_previous, database, tbm_id, n_cutters, follows)
 
 
 # Set on a retry's answer: the stored recommendation, sent again (nothing new was stored).
@@ -270,18 +274,19 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         previous = await _previous_state(services.database, body.tbm_id, checkpoint.n_cutters)
     advice = advisor.advise(checkpoint, life, body.blocky_broken, previous)
     planned = None
-    planner_previous = previous
+    ground_previous = None
     if (
         planner is not None
         and planner.ground
-        and previous is None
         and body.tbm_id is not None
+        and body.stroke is not None
         and life.min() <= 0.0
     ):
         # The planner reads the ground being bored from the last stroke's wear (docs/service.md,
-        # "The planner"); the model and the rule get what they got without it.
-        planner_previous = await _previous_state(
-            services.database, body.tbm_id, checkpoint.n_cutters
+        # "The planner"): only the stroke just before will do. The model and the rule get what
+        # they got without it.
+        ground_previous = await _previous_state(
+            services.database, body.tbm_id, checkpoint.n_cutters, follows=body.stroke
         )
     if planner is not None:
         # docs/service.md, "The planner": at an entry state the planner's plan is the answer's
@@ -294,7 +299,8 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
             advice,
             life,
             body.blocky_broken,
-            planner_previous,
+            previous,
+            ground_previous,
         )
         advice, planned = plan_it() if life.min() > 0.0 else await run_in_threadpool(plan_it)
     q_value = advice.q_value
