@@ -341,15 +341,10 @@ def validation_table(paths: list[Path], command: str) -> str:
 
 def write_section(path: Path, text: str, section: str = SECTION) -> None:
     """Replace this report's marked section of ``path`` (or append it)."""
-    old = path.read_text(encoding="utf-8") if path.exists() else ""
-    begin, end = f"<!-- begin {section} -->", f"<!-- end {section} -->"
-    if begin in old and end in old:
-        head, rest = old.split(begin, 1)
-        tail = rest.split(end, 1)[1].lstrip("\n")
-        new = head + text + tail
-    else:
-        new = old.rstrip("\n") + "\n\n" + text if old else text
-    path.write_text(new, encoding="utf-8")
+    # Imported here: the trainer loads Stable-Baselines3, which the planner's workers need not.
+    from trainer.results import write_doc_section
+
+    write_doc_section(path, text, section)
 
 
 def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list, list]:

@@ -14,6 +14,8 @@ instead of playing the episodes again.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tbmsim.checkpoint import Checkpoint, HeldOutEvaluation, PolicyRow
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import per_km_figures
@@ -163,3 +165,18 @@ def results_markdown(
                 comparisons.append(evaluate_checkpoint(checkpoint, episodes=episodes, seed=seed))
         sections.append(site_section(group[0].site_config, group, comparisons))
     return "\n\n".join(sections)
+
+
+def write_doc_section(path: Path, text: str, section: str) -> None:
+    """Replace the section of ``path`` between ``<!-- begin SECTION -->`` and ``<!-- end
+    SECTION -->`` with ``text`` (which carries both markers), or append it; the rest of the
+    file stays as it is."""
+    old = path.read_text(encoding="utf-8") if path.exists() else ""
+    begin, end = f"<!-- begin {section} -->", f"<!-- end {section} -->"
+    if begin in old and end in old:
+        head, rest = old.split(begin, 1)
+        tail = rest.split(end, 1)[1].lstrip("\n")
+        new = head + text + tail
+    else:
+        new = old.rstrip("\n") + "\n\n" + text if old else text
+    path.write_text(new, encoding="utf-8")

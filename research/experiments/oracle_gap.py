@@ -25,6 +25,7 @@ from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import TEST_SEED_BASE, EpisodeRecord, run_episode
 from tbmsim.oracle import OracleSettings, plan_episode
 from tbmsim.policies import best_rule
+from trainer.results import write_doc_section
 
 SECTION = "oracle-gap"
 LOSS_KEYS = ("entries", "wear_only_entries", "delta", "span", "replacement", "movement",
@@ -203,15 +204,7 @@ def markdown(report: dict, command: str) -> str:
 
 def write_section(path: Path, text: str) -> None:
     """Replace this report's marked section of ``path`` (or append it)."""
-    old = path.read_text(encoding="utf-8") if path.exists() else ""
-    begin, end = f"<!-- begin {SECTION} -->", f"<!-- end {SECTION} -->"
-    if begin in old and end in old:
-        head, rest = old.split(begin, 1)
-        tail = rest.split(end, 1)[1].lstrip("\n")
-        new = head + text + tail
-    else:
-        new = old.rstrip("\n") + "\n\n" + text if old else text
-    path.write_text(new, encoding="utf-8")
+    write_doc_section(path, text, SECTION)
 
 
 def main(argv: list[str] | None = None) -> int:
