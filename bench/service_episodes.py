@@ -36,16 +36,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.serving import free_port, percentiles, stop, wait_ready  # noqa: E402
-from tbmsim.actions import Move, Plan  # noqa: E402
+from tbmsim.actions import plan_from_json  # noqa: E402
 from tbmsim.checkpoint import load_checkpoint  # noqa: E402
 from tbmsim.env import CutterChangingEnv  # noqa: E402
 from tbmsim.evaluation import TEST_SEED_BASE, paired_interval  # noqa: E402
 
 WAYS = ("model", "rule", "advised")
-
-
-def _plan(fields: dict) -> Plan:
-    return Plan(tuple(fields["replace"]), tuple(Move(m["from"], m["to"]) for m in fields["move"]))
 
 
 def play(client: httpx.Client, model_id: str, config, seed: int, way: str, latency: list) -> dict:
@@ -68,9 +64,9 @@ def play(client: httpx.Client, model_id: str, config, seed: int, way: str, laten
         if answer.get("values") is not None and answer["values"].get("model") is not None:
             valued += 1
         if way == "model" or (way == "advised" and answer["recommended_source"] == "model"):
-            plan = _plan(answer)
+            plan = plan_from_json(answer)
         else:
-            plan = _plan(answer["baseline"])
+            plan = plan_from_json(answer["baseline"])
         life, reward, _, _, info = env.step_plan(plan)
         total += reward
         broken = [int(i) for i in info["blocky_broken"]]

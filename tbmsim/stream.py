@@ -25,7 +25,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
-from tbmsim.actions import Move, Plan
+from tbmsim.actions import plan_from_json
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 
@@ -125,12 +125,6 @@ def _call(request: StreamRequest, method: str, path: str, body: dict | None) -> 
         raise StreamError(f"{method} {request.url}{path}: {err}") from None
 
 
-def _plan(fields: dict) -> Plan:
-    return Plan(
-        tuple(fields["replace"]), tuple(Move(m["from"], m["to"]) for m in fields["move"])
-    )
-
-
 def _refused(what: str, status: int, detail: Any) -> StreamError:
     text = json.dumps(detail)[:300] if detail is not None else ""
     return StreamError(f"{what}: HTTP {status} {text}".strip())
@@ -191,7 +185,7 @@ def stream_machine(request: StreamRequest) -> StreamReport:
             if stale_status != 409:
                 raise _refused(f"stale stroke {old} after {stroke} was not refused",
                                stale_status, refusal)
-        plan = _plan(performed)
+        plan = plan_from_json(performed, "the advised plan")
         if plan.replace or plan.moves:
             report.entries += 1
             report.cutters_replaced += len(plan.replace)

@@ -9,16 +9,15 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
 import pytest
 import yaml
 from recipe_support import TINY_RECIPE
+from service_fixtures import free_port, stop, wait_ready
 
 from tbmsim.config import SiteConfig, load_config, save_config
 
@@ -32,12 +31,6 @@ def _run(*args: str) -> str:
                           text=True, timeout=600, env={**os.environ, "TBM_API_KEY": ""})
     assert done.returncode == 0, f"{' '.join(args)}\n{done.stdout}\n{done.stderr}"
     return done.stdout
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _get(url: str, method: str = "GET"):
@@ -65,7 +58,7 @@ def test_the_site_loop_from_the_first_stroke_to_a_promoted_model(tmp_path):
          "--test-episodes", "3", "--out", str(models), "--model-id", "small-tbm-0", "--quiet")
     (models / "DEFAULT").write_text("small-tbm-0\n", encoding="utf-8")
 
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     database = f"sqlite:///{tmp_path / 'service.sqlite'}"
     log = (tmp_path / "uvicorn.log").open("wb")
@@ -78,15 +71,7 @@ def test_the_site_loop_from_the_first_stroke_to_a_promoted_model(tmp_path):
         stderr=subprocess.STDOUT,
     )
     try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if _get(f"{url}/readyz"):
-                    break
-            except OSError:
-                assert server.poll() is None and time.monotonic() < deadline, "not ready"
-                time.sleep(0.3)
-
+        wait_ready(port, server)
         report = json.loads(_run(
             "tbmsim", "stream", "--url", url, "--site", str(tmp_path / "machine.yaml"),
             "--tbm-id", "SMALL-1", "--strokes", "600", "--seed", "7", "--first-stroke", "10",
@@ -125,6 +110,5 @@ def test_the_site_loop_from_the_first_stroke_to_a_promoted_model(tmp_path):
         assert yaml.safe_load((models / "small-tbm-0-r1" / "site.yaml").read_text()) \
             == calibrated.model_dump(mode="json")
     finally:
-        server.terminate()
-        server.wait(timeout=30)
+        stop(server)
         log.close()

@@ -798,7 +798,8 @@ def _continue_sb3(
     else:
         (folder / "stages").mkdir()
         (folder / "stages" / "operators.json").write_text(json.dumps(scored, indent=1) + "\n")
-        kept = [t for t in transitions if t.feedback_id in set(demonstrations)]
+        chosen = set(demonstrations)
+        kept = [t for t in transitions if t.feedback_id in chosen]
         if kept:
             clone_demonstrations(
                 model,

@@ -213,14 +213,13 @@ def test_promote_changes_the_default_only_when_not_worse(
 
 
 def _operators(lives: list[np.ndarray], plans: list[Plan]) -> OperatorStrokes:
-    n = len(lives[0])
     return OperatorStrokes(
         feedback_ids=list(range(1, len(lives) + 1)),
         lives=np.stack(lives),
         plans=plans,
         rewards=np.zeros(len(lives)),
         next_lives=np.stack(lives),
-    ) if n else None
+    )
 
 
 def test_operator_plans_are_scored_on_the_same_futures_as_the_rules(small_site):

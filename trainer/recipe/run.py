@@ -57,6 +57,7 @@ from tbmsim.policies import RULE_KINDS, UrgencyRule, make_rule
 from tbmsim.rules_tuning import grid_points, tune_rules, write_rule_settings
 from trainer.agents import load_policy_weights, save_checkpoint
 from trainer.evaluate import evaluate_checkpoint
+from trainer.imitation import Demonstrations
 from trainer.recipe.actor import agent_preset, distil, make_agent, recipe_observer
 from trainer.recipe.continuation import (
     OperatorStrokes,
@@ -338,7 +339,7 @@ def _stage_actor(
     expert,
     seed: int,
     rule_validation: float,
-    demonstrations=None,
+    demonstrations: Demonstrations | None = None,
 ):
     preset, site = request.preset, request.site
     observer = recipe_observer(site, rule, expert)
