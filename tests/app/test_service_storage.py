@@ -362,3 +362,94 @@ def test_a_recommendation_that_cannot_be_stored_is_503(client, monkeypatch):
     )
     assert response.status_code == 503
     assert "could not be stored" in response.json()["detail"]
+
+
+def _loop_writer(tmp_path, in_progress: list[int]):
+    from app.db.writer import RecommendationWriter
+
+    database = Database(f"sqlite:///{tmp_path / 'loop.sqlite'}")
+    database.migrate()
+    return database, RecommendationWriter(database, requests_in_progress=lambda: in_progress[0])
+
+
+def _stored_ids(database: Database) -> set[str]:
+    with database.reading() as session:
+        return set(session.scalars(select(Recommendation.id)))
+
+
+def test_a_lone_request_commits_its_row_on_the_loop_and_others_hand_it_over(tmp_path):
+    import asyncio
+
+    from app.db.writer import LOOP_COMMIT_MAX_S, StrokeTakenError
+
+    in_progress = [1]
+    database, writer = _loop_writer(tmp_path, in_progress)
+    try:
+        asyncio.run(writer.store_from_loop(_row("alone", tbm_id="T", stroke=1)))
+        assert writer.loop_commits == 1
+        # Another request in progress: the row goes to the writer thread (group commit).
+        in_progress[0] = 2
+        asyncio.run(writer.store_from_loop(_row("busy", tbm_id="T", stroke=2)))
+        assert writer.loop_commits == 1
+        # Slow commits (a disk's fsync) would stall the loop: the thread takes them.
+        in_progress[0] = 1
+        writer._commit_s = 2 * LOOP_COMMIT_MAX_S
+        asyncio.run(writer.store_from_loop(_row("slow", tbm_id="T", stroke=3)))
+        assert writer.loop_commits == 1
+        writer._commit_s = 0.0
+        # A taken key fails on the loop as it fails in the thread: the route answers a replay.
+        with pytest.raises(StrokeTakenError):
+            asyncio.run(writer.store_from_loop(_row("again", tbm_id="T", stroke=1)))
+        assert writer.loop_commits == 2
+        assert _stored_ids(database) == {"alone", "busy", "slow"}
+    finally:
+        writer.close()
+        database.dispose()
+
+
+def test_the_loop_never_waits_for_another_threads_write(tmp_path):
+    import asyncio
+    import threading
+
+    in_progress = [1]
+    database, writer = _loop_writer(tmp_path, in_progress)
+    held, release = threading.Event(), threading.Event()
+
+    def feedback_transaction() -> None:
+        with database.write_lock:
+            held.set()
+            release.wait(timeout=30)
+
+    holder = threading.Thread(target=feedback_transaction)
+    holder.start()
+    try:
+        assert held.wait(timeout=10)
+
+        async def store_then_release() -> None:
+            # The loop may not block on the lock: the row goes to the thread, which waits for
+            # the lock; the loop stays free to let the other write finish.
+            pending = asyncio.create_task(writer.store_from_loop(_row("queued")))
+            await asyncio.sleep(0.05)
+            assert not pending.done()
+            release.set()
+            await pending
+
+        asyncio.run(store_then_release())
+        assert writer.loop_commits == 0
+        assert _stored_ids(database) == {"queued"}
+    finally:
+        release.set()
+        holder.join(timeout=10)
+        writer.close()
+        database.dispose()
+
+
+def test_the_service_commits_a_lone_recommendation_on_the_loop(client):
+    writer = client.app.state.writer
+    before = writer.loop_commits
+    response = client.post(
+        "/recommend", json={"cutter_life": [1.0] * SMALL_N, "model": "small-idle",
+                            "tbm_id": "LOOP-1", "stroke": 1}
+    )
+    assert response.status_code == 200
+    assert writer.loop_commits == before + 1

@@ -364,8 +364,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
     answer = Recommendation.__pydantic_serializer__.to_json(recommendation, by_alias=True)
     row["answer"] = JsonText(answer.decode())
     try:
-        pending = services.writer.submit(row)
-        await services.writer.committed(pending)
+        await services.writer.store_from_loop(row)
     except StrokeTakenError:
         # A concurrent request (another client's retry, another worker) stored this key first.
         assert body.tbm_id is not None and body.stroke is not None
