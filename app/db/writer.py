@@ -10,8 +10,9 @@ share one fsync.
 A request that is alone (no other request in progress in the app) and finds the writer idle,
 on SQLite whose recent commits were fast, commits its row itself on the event loop's thread
 (:meth:`RecommendationWriter.store_from_loop`): handing one row to the thread and waking the
-loop again costs more than the commit (two wake-ups on shared cores, 0.4-0.8 ms of CPU per
-request in ``bench/recommend_breakdown.py``), and with nothing else in progress the loop has
+loop again costs about as much as the commit (two wake-ups: 0.1 ms of CPU per request in
+``bench/recommend_breakdown.py``'s ``store-thread``, 0.4-0.8 ms on busy cores), and with nothing
+else in progress the loop has
 nothing to do meanwhile. A slow disk's commit (an fsync of milliseconds) would stall the loop,
 so then every row goes to the thread.
 """
