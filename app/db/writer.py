@@ -12,9 +12,8 @@ on SQLite whose recent commits were fast, commits its row itself on the event lo
 (:meth:`RecommendationWriter.store_from_loop`): handing one row to the thread and waking the
 loop again costs about as much as the commit (two wake-ups: 0.1 ms of CPU per request in
 ``bench/recommend_breakdown.py``'s ``store-thread``, 0.4-0.8 ms on busy cores), and with nothing
-else in progress the loop has
-nothing to do meanwhile. A slow disk's commit (an fsync of milliseconds) would stall the loop,
-so then every row goes to the thread.
+else in progress the loop has nothing to do meanwhile. A slow disk's commit (an fsync of
+milliseconds) would stall the loop, so then every row goes to the thread.
 """
 
 from __future__ import annotations
