@@ -46,7 +46,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
-
 from serving import pick_model, states  # noqa: E402
 
 VARIANTS = ("service", "no-middleware", "advice-cached", "store-thread", "store-skipped", "bare")
@@ -217,7 +216,9 @@ async def measure(
                 wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
                 refused = [s for s in statuses if s != 200]
                 if refused:
-                    raise RuntimeError(f"{name}: {len(refused)} answers were not 200: {refused[:5]}")
+                    raise RuntimeError(
+                        f"{name}: {len(refused)} answers were not 200: {refused[:5]}"
+                    )
                 if round_index:
                     per_round[name].append(
                         {"wall_ms": wall * 1000 / requests, "cpu_ms": cpu * 1000 / requests}
