@@ -5,6 +5,12 @@ the same held-out episodes, and where the rule's reward goes that the planner ke
         --out research/results/oracle_gap.json --doc docs/results.md
 
 Single process, one episode after another (about a minute each for the planner on one core).
+Each finished seed's row is appended at once to ``--rows`` (``oracle_gap.rows.jsonl`` beside
+``--out``); ``--resume`` keeps the planner's rows of seeds already in ``--out`` or there (same
+planner settings and rule) and plans only the others, so that a run cut short loses at most the
+episode under way and a seed range can be extended. The rule and the model are replayed for a
+kept row unless it was played with the same model (its manifest's SHA-256); the report lists
+the kept rows planned by another command under ``reused``.
 ``--doc`` rewrites the section between ``<!-- begin oracle-gap -->`` and ``<!-- end oracle-gap
 -->`` of that file (appended when absent) with the tables of this run.
 """
@@ -83,7 +89,78 @@ def paired(a: list[float], b: list[float]) -> dict[str, float]:
             "high": float(d.mean() + half), "n": len(d)}
 
 
-def run(episodes: int, seed: int, model: str, settings: OracleSettings) -> dict:
+def _oracle_part(seed: int, config: SiteConfig, settings: OracleSettings,
+                 env: CutterChangingEnv) -> dict:
+    """The planner's side of one seed's row: its summary, passes and loss breakdown (the part
+    that takes a minute or more)."""
+    result = plan_episode(seed, config, settings)
+    oracle_record = run_episode(PlanReplay(result.plans), env, seed, keep_infos=True)
+    if abs(oracle_record.total_reward - result.reward) > 1e-9:
+        raise RuntimeError(f"seed {seed}: the oracle's plan does not replay to its reward")
+    return {**result.summary(), "passes": result.passes,
+            "oracle": breakdown(oracle_record, config)}
+
+
+def _baseline_part(row: dict, config: SiteConfig, env: CutterChangingEnv, rule, agent) -> dict:
+    """The rule's and the model's side of a row, played now; the rule's reward must be the one
+    the planner's search started from (else the environment changed since the planner ran)."""
+    s = row["seed"]
+    rule_record = run_episode(rule, env, s, keep_infos=True)
+    if abs(rule_record.total_reward - row["best_rule_reward"]) > 1e-9:
+        raise RuntimeError(
+            f"seed {s}: the best rule now scores {rule_record.total_reward}, the planner's row "
+            f"says {row['best_rule_reward']}: the environment changed, run without --resume"
+        )
+    started = time.perf_counter()
+    model_record = run_episode(agent, env, s, keep_infos=True)
+    return {
+        "model_reward": model_record.total_reward,
+        "model_seconds": round(time.perf_counter() - started, 2),
+        "rule": breakdown(rule_record, config),
+        "model": breakdown(model_record, config),
+    }
+
+
+def model_fingerprint(checkpoint) -> str:
+    """SHA-256 of the checkpoint's manifest (which holds its weights' SHA-256): a model id can
+    be retrained under the same name, so rows are matched to the model by this, not the id."""
+    from tbmsim.checkpoint import sha256_of
+
+    return sha256_of(Path(checkpoint.path) / "manifest.json")
+
+
+def reusable_rows(out: Path, rows: Path, settings: OracleSettings, rule_name: str) -> dict:
+    """Rows of earlier runs (``--resume``) by seed: those of the ``out`` report, then those of
+    the ``rows`` JSONL file (later lines win), kept only where the planner ran with the same
+    settings and the same best rule. Each value: ``{"row", "command", "model_fingerprint"}``."""
+    found: dict[int, dict] = {}
+
+    def offer(row: dict, meta: dict) -> None:
+        if meta.get("settings") == settings.__dict__ and meta.get("best_rule") == rule_name:
+            found[row["seed"]] = {"row": row, "command": meta.get("command"),
+                                  "model_fingerprint": meta.get("model_fingerprint")}
+
+    if out.is_file():
+        report = json.loads(out.read_text(encoding="utf-8"))
+        sources = {r["seed"]: r for r in report.get("reused", [])}
+        for row in report["per_seed"]:
+            # A row that an earlier resume reused keeps the command that planned it.
+            origin = sources.get(row["seed"], {}).get("command", report.get("command"))
+            offer(row, {**report, "command": origin})
+    if rows.is_file():
+        for line in rows.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                item = json.loads(line)
+                offer(item["row"], item)
+    return found
+
+
+def run(episodes: int, seed: int, model: str, settings: OracleSettings, command: str = "",
+        rows_path: Path | None = None, reuse: dict | None = None) -> dict:
+    """Every seed of ``seed .. seed + episodes - 1``. A seed in ``reuse`` keeps its planner's
+    part (the rule and the model replayed unless the row was played with this same model); each
+    finished row is appended to ``rows_path`` at once, so that a run cut short loses at most
+    the episode under way."""
     from trainer.__main__ import resolve_model
     from trainer.evaluate import CheckpointPolicy
 
@@ -92,28 +169,30 @@ def run(episodes: int, seed: int, model: str, settings: OracleSettings) -> dict:
     rule = best_rule(config=config)
     checkpoint = resolve_model(model)
     agent = CheckpointPolicy(checkpoint)
-    rows = []
+    fingerprint = model_fingerprint(checkpoint)
+    reuse = reuse or {}
+    rows, reused = [], []
     for s in range(seed, seed + episodes):
-        result = plan_episode(s, config, settings)
-        oracle_record = run_episode(PlanReplay(result.plans), env, s, keep_infos=True)
-        if abs(oracle_record.total_reward - result.reward) > 1e-9:
-            raise RuntimeError(f"seed {s}: the oracle's plan does not replay to its reward")
-        rule_record = run_episode(rule, env, s, keep_infos=True)
-        started = time.perf_counter()
-        model_record = run_episode(agent, env, s, keep_infos=True)
-        model_seconds = time.perf_counter() - started
-        row = {
-            **result.summary(),
-            "passes": result.passes,
-            "model_reward": model_record.total_reward,
-            "model_seconds": round(model_seconds, 2),
-            "oracle": breakdown(oracle_record, config),
-            "rule": breakdown(rule_record, config),
-            "model": breakdown(model_record, config),
-        }
+        earlier = reuse.get(s)
+        if earlier is None:
+            row = _oracle_part(s, config, settings, env)
+            row.update(_baseline_part(row, config, env, rule, agent))
+        else:
+            row = dict(earlier["row"])
+            if earlier["model_fingerprint"] != fingerprint:
+                row.update(_baseline_part(row, config, env, rule, agent))
+            if earlier["command"] != command:
+                reused.append({"seed": s, "command": earlier["command"]})
         rows.append(row)
-        print(json.dumps({k: row[k] for k in ("seed", "reward", "best_rule_reward",
-                                               "model_reward", "gap", "seconds")}), flush=True)
+        if rows_path is not None:
+            line = {"command": earlier["command"] if earlier else command,
+                    "settings": settings.__dict__, "best_rule": rule.name,
+                    "model": checkpoint.model_id, "model_fingerprint": fingerprint, "row": row}
+            with rows_path.open("a", encoding="utf-8") as f:
+                f.write(json.dumps(line) + "\n")
+        print(json.dumps({**{k: row[k] for k in ("seed", "reward", "best_rule_reward",
+                                                  "model_reward", "gap", "seconds")},
+                          "reused": earlier is not None}), flush=True)
     oracle = [r["reward"] for r in rows]
     ruled = [r["best_rule_reward"] for r in rows]
     modeled = [r["model_reward"] for r in rows]
@@ -126,7 +205,9 @@ def run(episodes: int, seed: int, model: str, settings: OracleSettings) -> dict:
         "seeds": [seed, seed + episodes - 1],
         "best_rule": rule.name,
         "model": checkpoint.model_id,
+        "model_fingerprint": fingerprint,
         "settings": settings.__dict__,
+        "reused": reused,
         "mean": {"oracle": float(np.mean(oracle)), "best_rule": float(np.mean(ruled)),
                  "model": float(np.mean(modeled)), "upper_bound": float(np.mean(bounds))},
         "oracle_minus_rule": paired(oracle, ruled),
@@ -145,6 +226,30 @@ def _ci(p: dict[str, float]) -> str:
     return f"{p['mean']:+.2f} [{p['low']:+.2f}, {p['high']:+.2f}]"
 
 
+def _ranges(seeds: list[int]) -> str:
+    """1, 2, 3, 7 -> "1..3, 7"."""
+    out, start = [], None
+    for a, b in zip(seeds, [*seeds[1:], None], strict=True):
+        start = a if start is None else start
+        if b != a + 1:
+            out.append(f"{start}..{a}" if a != start else f"{a}")
+            start = None
+    return ", ".join(out)
+
+
+def _reuse_sentence(report: dict) -> str:
+    by_command: dict[str, list[int]] = {}
+    for r in report.get("reused", []):
+        by_command.setdefault(r["command"], []).append(r["seed"])
+    return "".join(
+        f" The planner's plans of seeds {_ranges(sorted(seeds))} are those of `{c}` (same "
+        "planner settings and rule, kept by `--resume`; the rule and the model replayed with "
+        "this run's model, the rule's rewards checked equal to the ones the planner started "
+        "from)."
+        for c, seeds in by_command.items()
+    )
+
+
 def markdown(report: dict, command: str) -> str:
     m = report["mean"]
     losses = report["losses_per_episode"]
@@ -157,7 +262,7 @@ def markdown(report: dict, command: str) -> str:
         f"seeds {report['seeds'][0]}..{report['seeds'][1]}, default site. The planner "
         "(`python -m tbmsim oracle`, [`tbmsim/oracle.py`](../tbmsim/oracle.py)) reads each "
         "episode's whole future; its bound is an upper bound on every replacement-only plan of "
-        "the episode.",
+        "the episode." + _reuse_sentence(report),
         "",
         "| policy | mean reward | - best rule, per episode (95% CI) |",
         "|---|---|---|",
@@ -215,6 +320,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--window", type=int, default=OracleSettings.window)
     parser.add_argument("--bound-iterations", type=int, default=OracleSettings.bound_iterations)
     parser.add_argument("--out", type=Path, default=Path("research/results/oracle_gap.json"))
+    parser.add_argument("--rows", type=Path, default=None,
+                        help="JSONL file each finished seed's row is appended to (default: "
+                        "--out with the suffix .rows.jsonl)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the planner's rows of seeds already in --out or --rows "
+                        "(same settings and rule); plan only the others")
     parser.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     args = parser.parse_args(argv)
     if args.episodes < 2:
@@ -223,7 +334,15 @@ def main(argv: list[str] | None = None) -> int:
         sys.argv[1:] if argv is None else argv
     )
     settings = OracleSettings(window=args.window, bound_iterations=args.bound_iterations)
-    report = {"command": command, **run(args.episodes, args.seed, args.model, settings)}
+    rows_path = args.rows or args.out.with_suffix(".rows.jsonl")
+    rows_path.parent.mkdir(parents=True, exist_ok=True)
+    reuse = (reusable_rows(args.out, rows_path, settings, best_rule(config=SiteConfig()).name)
+             if args.resume else {})
+    if not args.resume:
+        # A fresh run: rows of an earlier one must not be mixed into a later resume of this.
+        rows_path.write_text("", encoding="utf-8")
+    report = {"command": command, **run(args.episodes, args.seed, args.model, settings,
+                                        command, rows_path, reuse)}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
     text = markdown(report, command)
