@@ -544,6 +544,12 @@ def _fraction(policy: np.ndarray, oracle: np.ndarray, rule: np.ndarray, resample
     }
 
 
+def _shown(path: Path) -> str:
+    """``path`` as the report names it: relative to the repository where it lies inside it."""
+    return str(path.relative_to(ROOT)) if path.is_absolute() and path.is_relative_to(ROOT) \
+        else str(path)
+
+
 def gap_report(args: argparse.Namespace, command: str) -> dict:
     """The fraction of the oracle's gap each compare report's planner closes on the oracle's
     seeds (``research/results/oracle_gap.json``), the rule's rewards checked to agree."""
@@ -552,11 +558,17 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
     out = {
         "command": command,
         "created_at": datetime.now(UTC).replace(microsecond=0).isoformat(),
-        "oracle_file": str(args.oracle.relative_to(ROOT)) if args.oracle.is_absolute()
-        else str(args.oracle),
+        "oracle_file": _shown(args.oracle),
         "oracle_seeds": [min(by_seed), max(by_seed)],
+        "oracle_episodes": len(by_seed),
+        "oracle_command": oracle["command"],
+        # Seeds whose plans an earlier oracle run made (kept by its --resume), by command.
+        "oracle_reused": oracle.get("reused", []),
         "policies": [],
     }
+    # The same fraction on the oracle's first --first seeds as well: the measurement made before
+    # the oracle was extended, recomputed from the same files.
+    first = set(sorted(by_seed)[: args.first]) if 0 < args.first < len(by_seed) else None
     for path in args.compare:
         report = json.loads(path.read_text(encoding="utf-8"))
         rows = [r for r in report["per_seed"] if r["seed"] in by_seed]
@@ -568,7 +580,7 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
             raise SystemExit(f"{path}: the rule's rewards differ from the oracle file's")
         oracle_reward = np.array([by_seed[r["seed"]]["reward"] for r in rows])
         entry = {
-            "file": str(path.relative_to(ROOT)) if path.is_absolute() else str(path),
+            "file": _shown(path),
             "compare_command": report["command"],
             "compare_created_at": report["created_at"],
             "planner": report["planner"],
@@ -583,13 +595,24 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
             "oracle_seeds_planner_minus_rule": paired_interval(
                 np.array([r["planner"]["reward"] for r in rows]) - rule
             ),
+            "oracle_seeds_model_minus_rule": paired_interval(
+                np.array([r["model"]["reward"] for r in rows]) - rule
+            ),
         }
+        keep = None if first is None else np.array([r["seed"] in first for r in rows])
         for kind in ("planner", "model"):
             policy = np.array([r[kind]["reward"] for r in rows])
             entry[f"{kind}_gap_fraction"] = _fraction(
                 policy, oracle_reward, rule, args.resamples, args.bootstrap_seed
             )
+            if keep is not None:
+                entry[f"{kind}_gap_fraction_first"] = _fraction(
+                    policy[keep], oracle_reward[keep], rule[keep], args.resamples,
+                    args.bootstrap_seed,
+                )
         out["policies"].append(entry)
+    if first is not None:
+        out["first_seeds"] = [min(first), max(first)]
     return out
 
 
@@ -602,36 +625,72 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "below) and the oracle's per-seed rewards "
         f"([`{report['oracle_file']}`](../{report['oracle_file']})); "
         "[`bench/results/planner_gap.json`](../bench/results/planner_gap.json). The fraction of "
-        "the gap closed is sum(policy - rule) / sum(oracle - rule) over the oracle's held-out "
-        f"seeds {report['oracle_seeds'][0]}..{report['oracle_seeds'][1]}, paired per seed; "
-        "its 95% interval is a percentile bootstrap over the seeds (the delta method's beside "
-        "it). The goal: at least a quarter.",
-        "",
-        "| planner | held-out run | fraction of the gap closed (bootstrap 95% CI) | delta "
-        "method | planner - rule on these seeds | planner - best rule, all seeds | planner - "
-        "default model, all seeds | decision p50 / p99 [ms] |",
-        "|---|---|---|---|---|---|---|---|",
+        "the gap closed is sum(policy - rule) / sum(oracle - rule) over the oracle's "
+        f"{report['oracle_episodes']} held-out seeds "
+        f"{report['oracle_seeds'][0]}..{report['oracle_seeds'][1]} (`{report['oracle_command']}`)"
+        ", paired per seed; its 95% interval is a percentile bootstrap over the seeds (the delta "
+        "method's beside it). The goal: at least a quarter.",
     ]
+    first = report.get("first_seeds")
+    if first is not None:
+        lines += [
+            "",
+            f"How many seeds, and why: the first measurement used the oracle's first "
+            f"{first[1] - first[0] + 1} seeds ({first[0]}..{first[1]}, the column on the right), "
+            "where the causal planner's interval reached below a quarter. Before any further "
+            "oracle episode was run, the plan was declared: extend the oracle to the 60 held-out "
+            "seeds 2000000..2000059 (the first 20 episodes' plans kept, not recomputed: "
+            "`--resume`), recompute every row's fraction and interval on those 60, and report it "
+            "whether above or below a quarter. The main column is that measurement.",
+        ]
+    first_header = "" if first is None else (
+        f" | on the first seeds {first[0]}..{first[1]} (bootstrap 95% CI)")
+    lines += [
+        "",
+        "| policy | held-out run | fraction of the gap closed (bootstrap 95% CI) | delta "
+        "method | policy - rule on these seeds | policy - best rule, all seeds | policy - "
+        f"default model, all seeds | decision p50 / p99 [ms]{first_header} |",
+        "|---|---|---|---|---|---|---|---|" + ("" if first is None else "---|"),
+    ]
+
+    def first_cell(e: dict, kind: str) -> str:
+        f1 = e.get(f"{kind}_gap_fraction_first")
+        if f1 is None:
+            return ""
+        return f" | {f1['fraction']:.1%} [{f1['bootstrap_low']:.1%}, {f1['bootstrap_high']:.1%}]"
+
     for e in report["policies"]:
         f = e["planner_gap_fraction"]
         p = e["planner"]
         d = e["decision_seconds"]
-        label = (f"K={p['futures']}, H={p['horizon']}, terminal price {p['terminal_price']:g}, "
-                 f"margin {p['margin_se']:g} se, ground {'on' if p.get('ground') else 'off'}")
+        label = (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
+                 f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
+                 f"{'on' if p.get('ground') else 'off'}")
         lines.append(
             f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
             f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
             f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] | "
             f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}] | "
             f"{_ci(e['oracle_seeds_planner_minus_rule'])} | {_ci(e['planner_minus_rule'])} | "
-            f"{_ci(e['planner_minus_model'])} | {d['p50'] * 1e3:.0f} / {d['p99'] * 1e3:.0f} |"
+            f"{_ci(e['planner_minus_model'])} | {d['p50'] * 1e3:.0f} / {d['p99'] * 1e3:.0f}"
+            f"{first_cell(e, 'planner')} |"
         )
+    e = report["policies"][-1]
+    f = e["model_gap_fraction"]
+    lines.append(
+        f"| default model `{e['model']}` | the same run | **{f['fraction']:.1%}** "
+        f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] | "
+        f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}] | "
+        f"{_ci(e['oracle_seeds_model_minus_rule'])} | "
+        f"{_ci(e['model_minus_rule'])} | - | -{first_cell(e, 'model')} |"
+    )
     m = report["policies"][-1]["model_gap_fraction"]
     lines += [
         "",
         f"The default model `{report['policies'][-1]['model']}` alone closes {m['fraction']:.1%} "
         f"[{m['bootstrap_low']:.1%}, {m['bootstrap_high']:.1%}] of it; the oracle is "
-        f"+{m['gap_mean']:.3f} per episode over the rule on these seeds. Decision times are "
+        f"+{m['gap_mean']:.3f} per episode over the rule on these "
+        f"{report['oracle_episodes']} seeds. Decision times are "
         "inside the evaluation (2 worker processes at nice 19 on the 2 shared cores, beside "
         "other work: their tail is the machine's load more than the planner's).",
     ]
@@ -641,11 +700,14 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         if last["bootstrap_low"] >= 0.25
         else "reaches a quarter on its mean, but its 95% interval still reaches below one"
         if last["fraction"] >= 0.25
-        else "does not reach a quarter"
+        else "does not reach a quarter, and its 95% interval lies below one"
+        if last["bootstrap_high"] < 0.25
+        else "does not reach a quarter on its mean, though its 95% interval reaches above one"
     )
     lines += [
         "",
-        f"The last row is the planner's default: it {verdict}. What it changes: the futures "
+        f"The last planner row is the planner's default: on these "
+        f"{report['oracle_episodes']} seeds it {verdict}. What it changes: the futures "
         "of the old planner started in unknown ground (fresh walks), which is what the oracle "
         "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
         "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
@@ -760,6 +822,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--oracle", type=Path, default=ROOT / "research/results/oracle_gap.json")
     g.add_argument("--validation", default="bench/results/planner_validation40*.json",
                    help="glob of the validation runs to tabulate")
+    g.add_argument("--first", type=int, default=20,
+                   help="also the fraction on the oracle's first N seeds (0: not)")
     g.add_argument("--resamples", type=int, default=10000)
     g.add_argument("--bootstrap-seed", type=int, default=0)
     g.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_gap.json")
