@@ -250,6 +250,17 @@ def _reuse_sentence(report: dict) -> str:
     )
 
 
+def _time_sentence(report: dict) -> str:
+    """The planner's time on the episodes this run planned, where it kept others' rows: the
+    kept ones were timed in another run, on a machine that may have been loaded otherwise."""
+    kept = {r["seed"] for r in report.get("reused", [])}
+    own = [r["seconds"] for r in report["per_seed"] if r["seed"] not in kept]
+    if not kept or not own:
+        return ""
+    return (f" On the {len(own)} episodes this run planned: {np.mean(own):.0f} s on average, "
+            f"at most {np.max(own):.0f} s.")
+
+
 def markdown(report: dict, command: str) -> str:
     m = report["mean"]
     losses = report["losses_per_episode"]
@@ -277,7 +288,7 @@ def markdown(report: dict, command: str) -> str:
         f"(the optimality gap): {report['bound_minus_oracle']['mean']:.3f} per episode on "
         f"average, at most {report['bound_minus_oracle']['max']:.3f}. Planner time: "
         f"{report['seconds_per_episode']['mean']:.0f} s per episode on average, at most "
-        f"{report['seconds_per_episode']['max']:.0f} s (one process).",
+        f"{report['seconds_per_episode']['max']:.0f} s (one process)." + _time_sentence(report),
         "",
         "Where the reward goes, per episode (the reward is 1000 less these; `broken` is the "
         "cutter-strokes spent at 0, divided by n):",
