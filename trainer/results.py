@@ -175,7 +175,9 @@ def write_doc_section(path: Path, text: str, section: str) -> None:
     begin, end = f"<!-- begin {section} -->", f"<!-- end {section} -->"
     if begin in old and end in old:
         head, rest = old.split(begin, 1)
-        tail = rest.split(end, 1)[1].lstrip("\n")
+        tail = rest.split(end, 1)[1]
+        # ``text`` ends its end marker's line; the blank lines after the section stay.
+        tail = tail[1:] if tail.startswith("\n") else tail
         new = head + text + tail
     else:
         new = old.rstrip("\n") + "\n\n" + text if old else text

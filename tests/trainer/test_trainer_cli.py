@@ -305,3 +305,16 @@ def test_validation_curve_is_on_disk_after_every_evaluation(small_site, tmp_path
     with (tmp_path / "validation.csv").open() as handle:
         rows = list(csv.DictReader(handle))
     assert [int(r["timesteps"]) for r in rows] == [100, 200]
+
+
+def test_a_rewritten_doc_section_keeps_the_text_around_it(tmp_path):
+    from trainer.results import write_doc_section
+
+    doc = tmp_path / "results.md"
+    doc.write_text("intro\n\n<!-- begin a -->\nold\n<!-- end a -->\n\n<!-- begin b -->\nb\n")
+    write_doc_section(doc, "<!-- begin a -->\nnew\n<!-- end a -->\n", "a")
+    assert doc.read_text() == (
+        "intro\n\n<!-- begin a -->\nnew\n<!-- end a -->\n\n<!-- begin b -->\nb\n"
+    )
+    write_doc_section(doc, "<!-- begin c -->\nc\n<!-- end c -->\n", "c")
+    assert doc.read_text().endswith("b\n\n<!-- begin c -->\nc\n<!-- end c -->\n")
