@@ -171,29 +171,46 @@ class ActorPolicy:
             return self.actor_mu(obs)[0].numpy()
 
 
+def _label(
+    label: Callable[..., Plan], life: np.ndarray, previous: np.ndarray | None
+) -> Plan:
+    """The demonstrator's plan for one state; one that ``reads_previous`` (the rollout planner
+    reading the ground) also gets the life one stroke before in the same episode (None at its
+    first stroke), as the service gives the planner its stored previous stroke."""
+    if getattr(label, "reads_previous", False):
+        return label(life, previous=previous)
+    return label(life)
+
+
 def _run_batched(
-    act: Callable[[np.ndarray], list[np.ndarray | Plan]],
+    act: Callable[[np.ndarray], list[np.ndarray | Plan]] | None,
     config: SiteConfig,
     seeds: Sequence[int],
-    label: Callable[[np.ndarray], Plan] | None = None,
+    label: Callable[..., Plan] | None = None,
     observe: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray], list[Plan]]:
     """Run one episode per seed in lockstep so the actor is called on a batch per stroke.
 
-    ``act`` and ``label`` see the cutter lives. Returns the episode rewards and, when ``label``
-    is given, every observation (through ``observe`` when given) with the demonstrator's plan
-    for it.
+    ``act`` and ``label`` see the cutter lives; ``act`` None: the demonstrator's plans drive
+    (each state is labelled once, which halves the cost of a demonstrator as slow as the
+    planner). Returns the episode rewards and, when ``label`` is given, every observation
+    (through ``observe`` when given) with the demonstrator's plan for it.
     """
+    if act is None and label is None:
+        raise ValueError("either act or label must be given")
     envs = [CutterChangingEnv(config=config) for _ in seeds]
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds, strict=True)])
+    previous: list[np.ndarray | None] = [None] * len(envs)
     totals = np.zeros(len(envs))
     seen: list[np.ndarray] = []
     plans: list[Plan] = []
     for _ in range(config.strokes_per_episode):
         if label is not None:
             seen.append(obs.copy() if observe is None else observe(obs))
-            plans.extend(label(o) for o in obs)
-        decisions = act(obs)
+            labels = [_label(label, o, p) for o, p in zip(obs, previous, strict=True)]
+            plans.extend(labels)
+        decisions = labels if act is None else act(obs)
+        previous = list(obs)
         nxt = []
         for k, (env, decision) in enumerate(zip(envs, decisions, strict=True)):
             if isinstance(decision, Plan):
@@ -219,7 +236,7 @@ def _actor_act(
 
 
 def collect(
-    rule: Callable[[np.ndarray], Plan],
+    rule: Callable[..., Plan],
     config: SiteConfig,
     seeds: Sequence[int],
     actor_mu: nn.Sequential | None = None,
@@ -227,16 +244,11 @@ def collect(
 ) -> tuple[Demonstrations, np.ndarray]:
     """Label every state visited with the rule's plan; states come from the rule itself or,
     with ``actor_mu``, from the clone (DAgger). The rule reads the lives; the data (and the
-    clone) hold them through ``observe`` when given. Returns the data and the episode
-    rewards."""
+    clone) hold them through ``observe`` when given; a rule that ``reads_previous`` also gets the
+    life one stroke before. Returns the data and the episode rewards."""
     if hasattr(rule, "reset"):
         rule.reset()
-    if actor_mu is None:
-
-        def act(obs: np.ndarray) -> list[Plan]:
-            return [rule(o) for o in obs]
-    else:
-        act = _actor_act(actor_mu, observe)
+    act = None if actor_mu is None else _actor_act(actor_mu, observe)
     totals, seen, plans = _run_batched(act, config, seeds, label=rule, observe=observe)
     n = config.n_cutters
     return Demonstrations(np.concatenate(seen), decision_targets(plans, n)), totals

@@ -27,6 +27,8 @@ batch_size: 512
 learning_rate: 1.0e-3
 acting_weight: 2.0
 acting_fraction: 0.2
+teacher: critic
+planner_futures: 512
 gamma: 0.9766519262714228
 value_episodes: 40
 value_explore: 0.3

@@ -6,6 +6,10 @@ service rebuilds from a request and the manifest alone: the cutter lives, where 
 (``critic_plan``). Seeing the critic's choice, the actor learns to copy it: on the default site
 its held-out score equals the critic policy's to 0.001 (docs/agent.md, section 7.4). No TD3
 gradient step is taken on the actor; stage 4 trains the TD3 critic for it.
+
+With the preset's ``teacher: planner`` the labels at entry states are the rollout planner's
+(:class:`PlannerTeacher`, issue 19 item 3: distil the planner into the actor) while the
+observation stays the same four blocks, so the model serves as any recipe model does.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint import FeatureObservation, Observer
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
+from tbmsim.planner import RolloutPlanner
 from tbmsim.policies import UrgencyRule
 from trainer.agents import build_agent
 from trainer.imitation import (
@@ -38,11 +43,13 @@ from trainer.recipe.preset import RecipePreset
 __all__ = [
     "ACTOR_FEATURES",
     "ActorRun",
+    "PlannerTeacher",
     "agent_preset",
     "collect_parallel",
     "distil",
     "make_agent",
     "recipe_observer",
+    "teacher_for",
 ]
 
 ACTOR_FEATURES: tuple[str, ...] = ("cutter_life", "rule_plan", "strokes_left", "critic_plan")
@@ -54,15 +61,54 @@ def recipe_observer(config: SiteConfig, rule: UrgencyRule, critic: CriticRule) -
     return Observer(config, ACTOR_FEATURES, rule=rule, critic=critic)
 
 
+class PlannerTeacher:
+    """The rollout planner as the actor's demonstrator: its plan at entry states (a cutter at
+    0), the critic's policy elsewhere (which there is the rule's plan: no entry).
+
+    It is asked with the life one stroke before in the same episode (``reads_previous``), from
+    whose wear the planner reads the ground being bored, as ``tbmsim.planner.PlannerPolicy`` and
+    the service give it; the actor itself observes the state alone, so what it can learn of
+    the planner is the part the state shows."""
+
+    reads_previous = True
+
+    def __init__(self, planner: RolloutPlanner, elsewhere: Callable[[np.ndarray], Plan]) -> None:
+        self.planner = planner
+        self.elsewhere = elsewhere
+
+    @property
+    def name(self) -> str:
+        return self.planner.name
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, life: np.ndarray, previous: np.ndarray | None = None) -> Plan:
+        decision = self.planner.decide(life, previous=previous)
+        return self.elsewhere(life) if decision is None else decision.plan
+
+
+def teacher_for(
+    preset: RecipePreset, config: SiteConfig, rule: UrgencyRule, critic: CriticRule
+) -> CriticRule | PlannerTeacher:
+    """The actor's demonstrator that ``preset.teacher`` names: the critic's policy, or the
+    rollout planner over the site's tuned urgency rule with the service's settings (those of
+    ``tbmsim.planner``) but ``planner_futures`` futures."""
+    if preset.teacher == "critic":
+        return critic
+    return PlannerTeacher(RolloutPlanner(rule, config, futures=preset.planner_futures), critic)
+
+
 def agent_preset(preset: RecipePreset) -> dict:
     """The ``trainer.presets.Preset`` of the SB3 TD3 agent that carries the actor and critic.
 
     ReLU hidden units: the decisions are sharp thresholds on the lives (a cutter at exactly 0),
     which piecewise-linear units represent with few neurons."""
+    teacher = "candidate critic's policy" if preset.teacher == "critic" else "rollout planner"
     return {
         "algorithm": "TD3",
-        "description": "the site recipe's TD3 agent: actor distilled from the candidate "
-        "critic's policy (BC + DAgger), critic trained for that actor (policy evaluation)",
+        "description": f"the site recipe's TD3 agent: actor distilled from the {teacher} "
+        "(BC + DAgger), critic trained for that actor (policy evaluation)",
         "net_arch": list(preset.net_arch),
         "critic_arch": list(preset.net_arch),
         "activation": "relu",
@@ -102,7 +148,7 @@ def _collect_share(seeds: list[int]) -> tuple[Demonstrations, np.ndarray]:
 
 
 def collect_parallel(
-    expert: Callable[[np.ndarray], Plan],
+    expert: Callable[..., Plan],
     config: SiteConfig,
     seeds: Sequence[int],
     observe: Callable[[np.ndarray], np.ndarray],
@@ -110,7 +156,8 @@ def collect_parallel(
     workers: int = 1,
 ) -> tuple[Demonstrations, np.ndarray]:
     """:func:`trainer.imitation.collect` split over ``workers`` forked processes, in seed
-    order (the labels do not depend on the split: the expert reads the state alone)."""
+    order (the labels do not depend on the split: the expert reads the state alone, or with the
+    planner the state and the stroke before in the same episode)."""
     _SHARED.update(expert=expert, config=config, observe=observe, actor_mu=actor_mu)
     shares = [list(part) for part in np.array_split(np.asarray(seeds), workers) if len(part)]
     if workers <= 1 or len(shares) == 1:
@@ -136,7 +183,7 @@ class ActorRun:
 
 def distil(
     model,
-    expert: CriticRule,
+    expert: CriticRule | PlannerTeacher,
     observer: Observer,
     config: SiteConfig,
     preset: RecipePreset,
@@ -151,7 +198,8 @@ def distil(
     warm: bool = False,
     extra: Demonstrations | None = None,
 ) -> ActorRun:
-    """Behaviour cloning on ``demo_episodes`` expert-driven episodes, then ``dagger_rounds``
+    """Behaviour cloning on ``demo_episodes`` expert-driven episodes (``expert``: the critic's
+    policy or the planner, :func:`teacher_for`), then ``dagger_rounds``
     rounds on episodes the actor drives; the actor of the best validation round is left in
     ``model``. ``stop`` returning True ends the rounds early (the best so far is kept);
     ``elapsed``: the run's wall time so far, recorded with each round (the learning curve).

@@ -60,6 +60,14 @@ class RecipePreset(BaseModel):
     acting_fraction: float = Field(
         0.2, ge=0, lt=1, description="Share of every minibatch drawn from acting states."
     )
+    teacher: Literal["critic", "planner"] = Field(
+        "critic",
+        description="The actor's teacher at entry states: the critic's policy, or the rollout "
+        "planner (tbmsim.planner, the ground read from the stroke before).",
+    )
+    planner_futures: int = Field(
+        512, ge=2, description="Sampled futures per decision of the planner teacher."
+    )
     # Stage 4: the TD3 critic for the fixed actor.
     gamma: float = Field(0.9766519262714228, gt=0, lt=1, description="Discount (Table B1).")
     value_episodes: int = Field(

@@ -8,7 +8,8 @@ folder under ``stages/``:
    tuned urgency rule is the base of the candidate plans.
 2. ``critic``: candidate plans of the rule's entries scored on sampled futures, a small critic
    regressed on their advantages, its margin chosen on validation seeds.
-3. ``actor``: the critic's policy distilled into the TD3 actor (behaviour cloning + DAgger).
+3. ``actor``: the critic's policy distilled into the TD3 actor (behaviour cloning + DAgger);
+   with ``teacher: planner`` the rollout planner's plans at entry states instead.
 4. ``values``: the TD3 critic trained for that actor (policy evaluation), and the value lead the
    rule's plan needs to be advised, chosen on validation seeds.
 5. ``evaluate``: the saved checkpoint against every tuned rule on held-out seeds, paired, and
@@ -58,7 +59,13 @@ from tbmsim.rules_tuning import grid_points, tune_rules, write_rule_settings
 from trainer.agents import load_policy_weights, save_checkpoint
 from trainer.evaluate import evaluate_checkpoint
 from trainer.imitation import Demonstrations
-from trainer.recipe.actor import agent_preset, distil, make_agent, recipe_observer
+from trainer.recipe.actor import (
+    agent_preset,
+    distil,
+    make_agent,
+    recipe_observer,
+    teacher_for,
+)
 from trainer.recipe.continuation import (
     OperatorStrokes,
     operator_demonstrations,
@@ -342,7 +349,10 @@ def _stage_actor(
     demonstrations: Demonstrations | None = None,
 ):
     preset, site = request.preset, request.site
+    # The actor observes the critic's plan (``critic_plan``) whoever teaches it: the served
+    # model is the same four blocks either way.
     observer = recipe_observer(site, rule, expert)
+    teacher = teacher_for(preset, site, rule, expert)
     model = make_agent(site, preset, observer, seed)
     warm = request.parent is not None and parent_actor_fits(request.parent, site, preset)
     if warm:
@@ -353,7 +363,7 @@ def _stage_actor(
     with progress.bar("3/5 actor", 1 + preset.dagger_rounds, "rounds") as bar:
         run = distil(
             model,
-            expert,
+            teacher,
             observer,
             site,
             preset,
@@ -382,6 +392,8 @@ def _stage_actor(
             "strokes": run.strokes,
             "seconds": spent,
             "started_from_parent": warm,
+            "teacher": preset.teacher,
+            "teacher_name": teacher.name,
             "operator_demonstrations": 0 if demonstrations is None else len(demonstrations),
         },
     )
