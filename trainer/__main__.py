@@ -56,6 +56,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--test-episodes", type=non_negative_int, default=None,
                        help="held-out episodes compared with the rules at the end (0: skip; "
                        "default 100 for the recipe, 20 for SB3 presets)")
+    train.add_argument("--rule-settings", type=Path, metavar="FILE",
+                       help="the recipe: the site's rules as tuned before (a recipe model's "
+                       "rule_settings.yaml for this site, tuned on the preset's rule_episodes) "
+                       "instead of tuning them again in stage 1")
     train.add_argument("--out", type=Path, default=DEFAULT_MODELS_DIR,
                        help="parent folder of the run folder (default models/)")
     train.add_argument("--model-id", help="run folder name (default PRESET-UTCSTAMP)")
@@ -220,6 +224,12 @@ def _run_train(args: argparse.Namespace, argv: list[str]) -> int:
 
     if isinstance(load_preset(args.preset)[1], RecipePreset):
         return _run_recipe(args, argv)
+    if args.rule_settings is not None:
+        from trainer.presets import PresetError
+
+        raise PresetError(
+            "--rule-settings: applies to the site recipe only (stage 1 of its run)"
+        )
     name, preset = _preset_with_overrides(args)
     site = _load_site(args.site)
     if args.test_episodes is None:
@@ -270,6 +280,7 @@ def _run_recipe(args: argparse.Namespace, argv: list[str]) -> int:
         quiet=args.quiet,
         max_minutes=args.max_minutes,
         test_episodes=100 if args.test_episodes is None else args.test_episodes,
+        rule_settings=args.rule_settings,
     )
     checkpoint = run_recipe(request)
     manifest = checkpoint.manifest

@@ -86,7 +86,7 @@ from trainer.recipe.preset import RecipePreset
 from trainer.recipe.values import advised_returns, calibrate, drive, fit_values
 from trainer.training import TrainerError
 
-__all__ = ["RecipeRequest", "StageClock", "run_recipe"]
+__all__ = ["RecipeRequest", "StageClock", "read_tuned_rules", "run_recipe"]
 
 # Seed ranges of the recipe's own episodes; none overlaps another, nor the validation
 # (1,000,000+) or held-out (2,000,000+) seeds. An episode is one seed.
@@ -133,6 +133,9 @@ class RecipeRequest:
     """``trainer retrain``: the strokes the site's operators decided, to learn from."""
     extra_manifest: dict[str, Any] = field(default_factory=dict)
     """More manifest fields (``trainer retrain``: the parent and the feedback)."""
+    rule_settings: Path | None = None
+    """``--rule-settings``: the site's rules as tuned before; stage 1 reads them instead of
+    tuning (:func:`read_tuned_rules` checks they were tuned as this run would tune them)."""
 
 
 @dataclass
@@ -222,22 +225,59 @@ def _prepare_folder(request: RecipeRequest) -> Path:
     return folder
 
 
-def _stage_rules(request: RecipeRequest, clock: StageClock, progress: _Progress, folder: Path):
+def read_tuned_rules(path: Path, site: SiteConfig, episodes: int) -> dict[str, dict[str, Any]]:
+    """The tuned rules of a ``rule_settings.yaml`` that stage 1 would have written for this
+    run: every rule kind, tuned on ``episodes`` training episodes from ``TRAIN_SEED_BASE``, for
+    the default site exactly when this run's site is the default (the file keeps no more of its
+    site; a recipe model's folder holds the ``site.yaml`` beside it). A TrainerError names what
+    does not match: the tuning is skipped only where it would give the same rules."""
+    try:
+        raw = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        raise TrainerError(f"--rule-settings: cannot read {path} ({err})") from None
+    rules = raw.get("rules") if isinstance(raw, dict) else None
+    if not isinstance(rules, dict) or set(rules) != set(RULE_KINDS):
+        raise TrainerError(
+            f"--rule-settings: {path} must hold tuned settings for every rule kind "
+            f"({', '.join(RULE_KINDS)})"
+        )
+    seeds = raw.get("training_seeds") or {}
+    if seeds.get("first") != TRAIN_SEED_BASE or seeds.get("episodes") != episodes:
+        raise TrainerError(
+            f"--rule-settings: {path} was tuned on training seeds {seeds}; this run tunes on "
+            f"{{'first': {TRAIN_SEED_BASE}, 'episodes': {episodes}}} (rule_episodes)"
+        )
+    if raw.get("site_config_is_default") is not (site == SiteConfig()):
+        raise TrainerError(
+            f"--rule-settings: {path} was tuned for "
+            f"{'the default site' if raw.get('site_config_is_default') else 'another site'}, "
+            f"this run's site is {'the default' if site == SiteConfig() else 'not the default'}"
+        )
+    tuned = {}
+    for kind in RULE_KINDS:
+        entry = rules[kind]
+        if not isinstance(entry, dict) or "train_mean_reward" not in entry:
+            raise TrainerError(f"--rule-settings: {path}: {kind} has no train_mean_reward")
+        params = dict(entry.get("params") or {})
+        try:
+            make_rule(kind, site, **params)
+        except (TypeError, ValueError) as err:
+            raise TrainerError(f"--rule-settings: {path}: {kind}: {err}") from None
+        tuned[kind] = {"params": params, "train_mean_reward": float(entry["train_mean_reward"])}
+    return tuned
+
+
+def _stage_rules(
+    request: RecipeRequest,
+    clock: StageClock,
+    progress: _Progress,
+    folder: Path,
+    tuned_before: dict[str, dict[str, Any]] | None,
+):
     preset, site = request.preset, request.site
-    total = sum(1 for kind in RULE_KINDS for _ in grid_points(kind, site))
     out = folder / "stages" / "1-rules"
     out.mkdir(parents=True)
-    with progress.bar("1/5 rules", total, "points") as bar:
-        tuned = tune_rules(
-            site,
-            preset.rule_episodes,
-            TRAIN_SEED_BASE,
-            workers=preset.workers,
-            on_point=lambda *_: bar.update(1),
-            # A retrained model is compared with its site's best rule: a tuning cut short
-            # would make that rule look worse than it is.
-            stop=None if request.parent is not None else clock.out_of_time,
-        )
+    tuned = tuned_before if tuned_before is not None else _tune(request, clock, progress)
     settings_path = write_rule_settings(
         tuned,
         out / "rule_settings.yaml",
@@ -248,12 +288,29 @@ def _stage_rules(request: RecipeRequest, clock: StageClock, progress: _Progress,
     )
     best_kind = max(tuned, key=lambda kind: tuned[kind]["train_mean_reward"])
     spent = clock.end()
+    source = "" if request.rule_settings is None else f", read from {request.rule_settings}"
     progress.line(
         f"stage rules: best {best_kind} {tuned[best_kind]['params']} at "
         f"{tuned[best_kind]['train_mean_reward']:.2f} on {preset.rule_episodes} training "
-        f"episodes; urgency {tuned['urgency']['params']} ({_minutes(spent)})"
+        f"episodes; urgency {tuned['urgency']['params']}{source} ({_minutes(spent)})"
     )
     return tuned, best_kind, settings_path
+
+
+def _tune(request: RecipeRequest, clock: StageClock, progress: _Progress):
+    preset, site = request.preset, request.site
+    total = sum(1 for kind in RULE_KINDS for _ in grid_points(kind, site))
+    with progress.bar("1/5 rules", total, "points") as bar:
+        return tune_rules(
+            site,
+            preset.rule_episodes,
+            TRAIN_SEED_BASE,
+            workers=preset.workers,
+            on_point=lambda *_: bar.update(1),
+            # A retrained model is compared with its site's best rule: a tuning cut short
+            # would make that rule look worse than it is.
+            stop=None if request.parent is not None else clock.out_of_time,
+        )
 
 
 @dataclass
@@ -483,6 +540,12 @@ def _stage_values(
 def run_recipe(request: RecipeRequest) -> Checkpoint:
     """Run the five stages and return the saved, evaluated checkpoint."""
     torch.set_num_threads(1)
+    tuned_before = None
+    if request.rule_settings is not None:
+        # Checked before the run folder exists: a file that does not fit leaves nothing behind.
+        tuned_before = read_tuned_rules(
+            request.rule_settings, request.site, request.preset.rule_episodes
+        )
     folder = _prepare_folder(request)
     preset, site = request.preset, request.site
     clock = StageClock(None if request.max_minutes is None else request.max_minutes * 60.0)
@@ -494,7 +557,9 @@ def run_recipe(request: RecipeRequest) -> Checkpoint:
         clock.begin(stage, share, sum(shares.values()))
 
     begin("rules", shares["rules"])
-    tuned, best_kind, settings_path = _stage_rules(request, clock, progress, folder)
+    tuned, best_kind, settings_path = _stage_rules(
+        request, clock, progress, folder, tuned_before
+    )
     shares.pop("rules")
     rule = make_rule("urgency", site, **tuned["urgency"]["params"])
     families = CandidateFamilies.for_site(preset, site)
