@@ -7,6 +7,8 @@ paired held-out comparison and latency.
     python bench/planner.py latency [--states 300] [--rounds 3]
         [--out bench/results/planner_latency.json]
     python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
+    python bench/planner.py distilled MODEL [--compare bench/results/planner_compare_ground.json]
+        [--out bench/results/planner_distilled.json] [--doc docs/results.md]
 
 ``compare`` plays, on the same seeds (``tbmsim.evaluation.TEST_SEED_BASE`` by default), the
 model's site's best rule, the model alone and the planner policy the service answers with
@@ -26,6 +28,15 @@ the same entry states. The service's planner has the defaults of ``tbmsim.planne
 is asserted.
 
 ``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
+
+``distilled`` pairs a model taught by the planner (``python -m trainer train --set
+teacher=planner``) with a held-out ``compare`` run, seed by seed, without playing an episode
+again: the model's manifest holds its reward minus the best rule's on each held-out seed, the
+compare run every policy's reward on the same seeds. It checks that the two agree where they
+overlap (the same seeds and rule, and the compare run's model minus rule equal to that model's
+own manifest to 1e-6), then reports the new model against the rule, the compare run's model and
+the planner, and how much of the planner's gain over that model it keeps. With ``--doc`` it
+rewrites the section between ``<!-- begin planner-distil -->`` and ``<!-- end planner-distil -->``.
 """
 
 from __future__ import annotations
@@ -724,6 +735,108 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     return "\n".join(lines) + "\n"
 
 
+def distilled_report(args: argparse.Namespace, command: str) -> dict:
+    """The planner-taught model paired with a stored compare run (see the module docstring)."""
+    run = json.loads(args.compare.read_text(encoding="utf-8"))
+    student = load_checkpoint(_model_folder(args.model)).manifest
+    evaluation = student.evaluation
+    if evaluation is None or evaluation.paired_difference is None:
+        raise SystemExit(f"{args.model}: its manifest has no held-out evaluation")
+    paired = evaluation.paired_difference
+    seeds = [x["seed"] for x in run["per_seed"]]
+    if evaluation.seed != seeds[0] or paired.n != len(seeds) or seeds != list(
+        range(seeds[0], seeds[0] + len(seeds))
+    ):
+        raise SystemExit(f"{args.model}: evaluated on {paired.n} seeds from {evaluation.seed}, "
+                         f"the compare run on {len(seeds)} from {seeds[0]}")
+    if paired.versus != run["best_rule"]:
+        raise SystemExit(f"{args.model} is paired with {paired.versus}, the compare run with "
+                         f"{run['best_rule']}")
+    teacher = (student.recipe or {}).get("teacher")
+    rule = np.array([x["rule"]["reward"] for x in run["per_seed"]])
+    model = np.array([x["model"]["reward"] for x in run["per_seed"]])
+    planner = np.array([x["planner"]["reward"] for x in run["per_seed"]])
+    # The rule's rewards of the compare run are those the trainer's evaluation paired with: the
+    # compare run's model, evaluated by the trainer, must show the same differences.
+    reference = load_checkpoint(_model_folder(run["model"])).manifest.evaluation.paired_difference
+    mismatch = float(np.max(np.abs((model - rule) - np.asarray(reference.per_seed))))
+    if reference.versus != run["best_rule"] or mismatch > 1e-6:
+        raise SystemExit(f"{run['model']}'s manifest does not match the compare run "
+                         f"(largest per-seed difference {mismatch:g})")
+    student_reward = rule + np.asarray(paired.per_seed)
+    gain = planner - model
+    return {
+        "command": command,
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "model": student.model_id,
+        "model_command": student.command,
+        "teacher": teacher,
+        "recipe": student.recipe,
+        "stage_seconds": student.stage_seconds,
+        "compare": str(args.compare.relative_to(ROOT) if args.compare.is_absolute() and
+                       args.compare.is_relative_to(ROOT) else args.compare),
+        "compare_command": run["command"],
+        "compare_model": run["model"],
+        "best_rule": run["best_rule"],
+        "seeds": [seeds[0], seeds[-1]],
+        "episodes": len(seeds),
+        "planner": run["planner"],
+        "mean": {"rule": float(rule.mean()), "compare_model": float(model.mean()),
+                 "planner": float(planner.mean()), "model": float(student_reward.mean())},
+        "model_minus_rule": paired_interval(student_reward - rule),
+        "model_minus_compare_model": paired_interval(student_reward - model),
+        "model_minus_planner": paired_interval(student_reward - planner),
+        "planner_minus_compare_model": paired_interval(gain),
+        # Sums over the seeds, as the oracle's gap is: the share of the planner's gain over the
+        # compare run's model (and over the rule) that the taught model has.
+        "kept_of_gain_over_compare_model": float((student_reward - model).sum() / gain.sum()),
+        "kept_of_gain_over_rule": float((student_reward - rule).sum() / (planner - rule).sum()),
+        "per_seed": [{"seed": s, "model": float(r)} for s, r in zip(seeds, student_reward,
+                                                                      strict=True)],
+    }
+
+
+def distilled_markdown(report: dict) -> str:
+    recipe = report["recipe"] or {}
+    seconds = report["stage_seconds"] or {}
+    minutes = ", ".join(f"{k} {v / 60:.1f}" for k, v in seconds.items())
+    lines = [
+        f"<!-- begin {SECTION}-distil -->",
+        "### Distilling the planner into the TD3 actor (issue 19, item 3)",
+        "",
+        f"Written by `{report['command']}`; [`bench/results/planner_distilled.json`]"
+        "(../bench/results/planner_distilled.json). The model: "
+        f"`{' '.join(report['model_command'])}` (teacher `{report['teacher']}`, "
+        f"{recipe.get('planner_futures')} futures per planner decision; minutes per stage: "
+        f"{minutes}). Paired per seed with the compare run `{report['compare_command']}` on "
+        f"held-out seeds {report['seeds'][0]}..{report['seeds'][1]} ({report['episodes']} "
+        "episodes), from the per-seed rewards the model's manifest and that run hold.",
+        "",
+        "| policy | mean reward |",
+        "|---|---|",
+        f"| rollout planner (ground on), `{report['compare_model']}` elsewhere | "
+        f"{report['mean']['planner']:.2f} |",
+        f"| actor taught by the planner `{report['model']}` | {report['mean']['model']:.2f} |",
+        f"| default model `{report['compare_model']}` | {report['mean']['compare_model']:.2f} |",
+        f"| best rule `{report['best_rule']}` | {report['mean']['rule']:.2f} |",
+        "",
+        "| paired, per episode | mean [95% CI] |",
+        "|---|---|",
+        f"| taught actor - best rule | {_ci(report['model_minus_rule'])} |",
+        f"| taught actor - `{report['compare_model']}` | "
+        f"{_ci(report['model_minus_compare_model'])} |",
+        f"| taught actor - planner | {_ci(report['model_minus_planner'])} |",
+        f"| planner - `{report['compare_model']}` | "
+        f"{_ci(report['planner_minus_compare_model'])} |",
+        "",
+        f"The actor keeps {report['kept_of_gain_over_compare_model']:.0%} of the planner's gain "
+        f"over `{report['compare_model']}` and {report['kept_of_gain_over_rule']:.0%} of its "
+        "gain over the best rule (sums over the seeds).",
+        f"<!-- end {SECTION}-distil -->",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -765,6 +878,13 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_gap.json")
     g.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json")
     g.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    d = sub.add_parser("distilled", help="a planner-taught model paired with a compare run")
+    d.add_argument("model", help="model id under models/ or a folder")
+    d.add_argument("--compare", type=Path,
+                   default=ROOT / "bench/results/planner_compare_ground.json",
+                   help="held-out compare JSON of the planner and the default model")
+    d.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_distilled.json")
+    d.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
     table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
     table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
@@ -793,6 +913,14 @@ def main(argv: list[str] | None = None) -> int:
         text = gap_markdown(report, sorted(ROOT.glob(args.validation)), quoted)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-causal")
+        print(text)
+    elif args.command == "distilled":
+        report = distilled_report(args, command)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        text = distilled_markdown(report)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-distil")
         print(text)
     elif args.command == "table":
         files = []
