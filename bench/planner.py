@@ -802,7 +802,7 @@ def distilled_markdown(report: dict) -> str:
     minutes = ", ".join(f"{k} {v / 60:.1f}" for k, v in seconds.items())
     lines = [
         f"<!-- begin {SECTION}-distil -->",
-        "### Distilling the planner into the TD3 actor (issue 19, item 3)",
+        "## Distilling the planner into the TD3 actor (issue 19, item 3)",
         "",
         f"Written by `{report['command']}`; [`bench/results/planner_distilled.json`]"
         "(../bench/results/planner_distilled.json). The model: "
@@ -829,9 +829,13 @@ def distilled_markdown(report: dict) -> str:
         f"| planner - `{report['compare_model']}` | "
         f"{_ci(report['planner_minus_compare_model'])} |",
         "",
-        f"The actor keeps {report['kept_of_gain_over_compare_model']:.0%} of the planner's gain "
-        f"over `{report['compare_model']}` and {report['kept_of_gain_over_rule']:.0%} of its "
-        "gain over the best rule (sums over the seeds).",
+        f"Distillation: tried; the actor keeps {report['kept_of_gain_over_compare_model']:.0%} "
+        f"of the planner's gain over `{report['compare_model']}` and "
+        f"{report['kept_of_gain_over_rule']:.0%} of its gain over the best rule (sums over "
+        "the seeds). "
+        + ("It beats " if report["model_minus_compare_model"]["low"] > 0 else
+           "It does not beat ")
+        + f"`{report['compare_model']}` with the paired 95% interval above 0.",
         f"<!-- end {SECTION}-distil -->",
     ]
     return "\n".join(lines) + "\n"
