@@ -62,6 +62,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from serving import free_port, percentiles, post_bytes, read_response, stop, wait_ready  # noqa: E402
 
+from tbmsim.actions import decode  # noqa: E402
 from tbmsim.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
 from tbmsim.env import CutterChangingEnv  # noqa: E402
 from tbmsim.evaluation import (  # noqa: E402
@@ -796,6 +797,50 @@ def distilled_report(args: argparse.Namespace, command: str) -> dict:
     }
 
 
+def entry_agreement(models: list[str], futures: int, episodes: int) -> dict:
+    """How often each model's plan, and its critic's, is the planner's at the entry states of
+    ``episodes`` planner-driven validation episodes (the states a planner-taught actor is
+    trained on, seeds the training never used): what the actor could copy of its teacher.
+    The planner is the teacher of ``teacher: planner``: over the first model's tuned urgency
+    rule, ``futures`` futures, the ground read from the stroke before."""
+    checkpoints = [load_checkpoint(_model_folder(m)) for m in models]
+    first = checkpoints[0]
+    site, n = first.site_config, first.n_cutters
+    planner = RolloutPlanner(first.feature_rule, site, futures=futures)
+    env = CutterChangingEnv(config=site)
+    entries = overruled = 0
+    same = {c.model_id: {"model": 0, "critic": 0, "model_is_critic": 0} for c in checkpoints}
+    for seed in range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes):
+        life, _ = env.reset(seed=seed)
+        previous = None
+        for _ in range(site.strokes_per_episode):
+            decision = planner.decide(life, previous=previous)
+            plan = first.feature_critic(life) if decision is None else decision.plan
+            if decision is not None:
+                entries += 1
+                overruled += decision.overrules_rule
+                for c in checkpoints:
+                    own = decode(c.predict(c.observe(life)), n)
+                    critic = c.feature_critic(life)
+                    row = same[c.model_id]
+                    row["model"] += own == plan
+                    row["critic"] += critic == plan
+                    row["model_is_critic"] += own == critic
+            previous = life
+            life, *_ = env.step_plan(plan)
+    return {
+        "episodes": episodes,
+        "seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes - 1],
+        "futures": futures,
+        "entries": entries,
+        "planner_overrules_rule": overruled,
+        "share_equal_to_planner": {
+            model_id: {k: v / max(1, entries) for k, v in row.items()}
+            for model_id, row in same.items()
+        },
+    }
+
+
 def distilled_markdown(report: dict) -> str:
     recipe = report["recipe"] or {}
     seconds = report["stage_seconds"] or {}
@@ -836,8 +881,26 @@ def distilled_markdown(report: dict) -> str:
         + ("It beats " if report["model_minus_compare_model"]["low"] > 0 else
            "It does not beat ")
         + f"`{report['compare_model']}` with the paired 95% interval above 0.",
-        f"<!-- end {SECTION}-distil -->",
     ]
+    agreement = report.get("agreement")
+    if agreement:
+        shares = agreement["share_equal_to_planner"]
+        lines += [
+            "",
+            f"What the actor copies: at the {agreement['entries']} entry states of "
+            f"{agreement['episodes']} planner-driven validation episodes (seeds "
+            f"{agreement['seeds'][0]}..{agreement['seeds'][1]}; the planner overrules the rule "
+            f"at {agreement['planner_overrules_rule']}), the plan equals the planner's:",
+            "",
+            "| model | its own plan | its critic's plan (observed) | own plan = critic's |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| `{model_id}` | {row['model']:.1%} | {row['critic']:.1%} | "
+            f"{row['model_is_critic']:.1%} |"
+            for model_id, row in shares.items()
+        ]
+    lines.append(f"<!-- end {SECTION}-distil -->")
     return "\n".join(lines) + "\n"
 
 
@@ -887,6 +950,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--compare", type=Path,
                    default=ROOT / "bench/results/planner_compare_ground.json",
                    help="held-out compare JSON of the planner and the default model")
+    d.add_argument("--agreement-episodes", type=int, default=0,
+                   help="planner-driven validation episodes whose entry states count how often "
+                   "the model's plan is the planner's (0: none)")
     d.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_distilled.json")
     d.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
@@ -920,6 +986,11 @@ def main(argv: list[str] | None = None) -> int:
         print(text)
     elif args.command == "distilled":
         report = distilled_report(args, command)
+        if args.agreement_episodes > 0:
+            futures = (report["recipe"] or {}).get("planner_futures") or DEFAULT_FUTURES
+            report["agreement"] = entry_agreement(
+                [args.model, report["compare_model"]], futures, args.agreement_episodes
+            )
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
         text = distilled_markdown(report)
