@@ -676,7 +676,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "rollouts' continuation (the rule after the first stroke, one step of policy "
         "iteration) and the one-stroke reading of the ground (the UCS stays uncertain; the "
         "service stores one previous stroke) are the next levers. Distilling the planner into "
-        "the TD3 actor was not tried.",
+        "the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]
