@@ -76,6 +76,9 @@ def test_teacher_for_builds_the_served_planner(fast_site, planner_preset, rule, 
     # The service's settings (tbmsim.planner's defaults: ground on), but planner_futures.
     assert teacher.planner.describe() == {**served.describe(), "futures": 8}
     assert teacher.planner.ground
+    blind = teacher_for(planner_preset.model_copy(update={"planner_ground": False}), fast_site,
+                        rule, critic)
+    assert blind.planner.describe() == {**served.describe(), "futures": 8, "ground": False}
 
 
 def test_the_planner_labels_each_entry_with_the_stroke_before(fast_site, rule):

@@ -29,6 +29,7 @@ acting_weight: 2.0
 acting_fraction: 0.2
 teacher: critic
 planner_futures: 512
+planner_ground: true
 gamma: 0.9766519262714228
 value_episodes: 40
 value_explore: 0.3

@@ -93,10 +93,14 @@ def teacher_for(
 ) -> CriticRule | PlannerTeacher:
     """The actor's demonstrator that ``preset.teacher`` names: the critic's policy, or the
     rollout planner over the site's tuned urgency rule with the service's settings (those of
-    ``tbmsim.planner``) but ``planner_futures`` futures."""
+    ``tbmsim.planner``) but ``planner_futures`` futures and ``planner_ground`` (off: futures
+    in unknown ground, the part of the planner the actor's history-free observation shows)."""
     if preset.teacher == "critic":
         return critic
-    return PlannerTeacher(RolloutPlanner(rule, config, futures=preset.planner_futures), critic)
+    planner = RolloutPlanner(
+        rule, config, futures=preset.planner_futures, ground=preset.planner_ground
+    )
+    return PlannerTeacher(planner, critic)
 
 
 def agent_preset(preset: RecipePreset) -> dict:

@@ -68,6 +68,9 @@ class RecipePreset(BaseModel):
     planner_futures: int = Field(
         512, ge=2, description="Sampled futures per decision of the planner teacher."
     )
+    planner_ground: bool = Field(
+        True, description="The planner teacher reads the ground from the stroke before."
+    )
     # Stage 4: the TD3 critic for the fixed actor.
     gamma: float = Field(0.9766519262714228, gt=0, lt=1, description="Discount (Table B1).")
     value_episodes: int = Field(
