@@ -7,7 +7,8 @@ paired held-out comparison and latency.
     python bench/planner.py latency [--states 300] [--rounds 3]
         [--out bench/results/planner_latency.json]
     python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
-    python bench/planner.py distilled MODEL [--compare bench/results/planner_compare_ground.json]
+    python bench/planner.py distilled MODEL [MODEL ...]
+        [--compare bench/results/planner_compare_ground.json] [--agreement-episodes N]
         [--out bench/results/planner_distilled.json] [--doc docs/results.md]
 
 ``compare`` plays, on the same seeds (``tbmsim.evaluation.TEST_SEED_BASE`` by default), the
@@ -29,12 +30,12 @@ is asserted.
 
 ``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
 
-``distilled`` pairs a model taught by the planner (``python -m trainer train --set
+``distilled`` pairs models taught by the planner (``python -m trainer train --set
 teacher=planner``) with a held-out ``compare`` run, seed by seed, without playing an episode
 again: the model's manifest holds its reward minus the best rule's on each held-out seed, the
 compare run every policy's reward on the same seeds. It checks that the two agree where they
 overlap (the same seeds and rule, and the compare run's model minus rule equal to that model's
-own manifest to 1e-6), then reports the new model against the rule, the compare run's model and
+own manifest to 1e-6), then reports each new model against the rule, the compare run's model and
 the planner, and how much of the planner's gain over that model it keeps. With ``--doc`` it
 rewrites the section between ``<!-- begin planner-distil -->`` and ``<!-- end planner-distil -->``.
 """
@@ -736,46 +737,68 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     return "\n".join(lines) + "\n"
 
 
-def distilled_report(args: argparse.Namespace, command: str) -> dict:
-    """The planner-taught model paired with a stored compare run (see the module docstring)."""
-    run = json.loads(args.compare.read_text(encoding="utf-8"))
-    student = load_checkpoint(_model_folder(args.model)).manifest
+def _taught(name: str, run: dict, rule: np.ndarray, model: np.ndarray,
+            planner: np.ndarray) -> dict:
+    """One planner-taught model against the compare run's policies, seed by seed."""
+    student = load_checkpoint(_model_folder(name)).manifest
     evaluation = student.evaluation
     if evaluation is None or evaluation.paired_difference is None:
-        raise SystemExit(f"{args.model}: its manifest has no held-out evaluation")
+        raise SystemExit(f"{name}: its manifest has no held-out evaluation")
     paired = evaluation.paired_difference
     seeds = [x["seed"] for x in run["per_seed"]]
     if evaluation.seed != seeds[0] or paired.n != len(seeds) or seeds != list(
         range(seeds[0], seeds[0] + len(seeds))
     ):
-        raise SystemExit(f"{args.model}: evaluated on {paired.n} seeds from {evaluation.seed}, "
+        raise SystemExit(f"{name}: evaluated on {paired.n} seeds from {evaluation.seed}, "
                          f"the compare run on {len(seeds)} from {seeds[0]}")
     if paired.versus != run["best_rule"]:
-        raise SystemExit(f"{args.model} is paired with {paired.versus}, the compare run with "
+        raise SystemExit(f"{name} is paired with {paired.versus}, the compare run with "
                          f"{run['best_rule']}")
-    teacher = (student.recipe or {}).get("teacher")
+    reward = rule + np.asarray(paired.per_seed)
+    recipe = student.recipe or {}
+    return {
+        "model": student.model_id,
+        "model_command": student.command,
+        "teacher": recipe.get("teacher"),
+        "recipe": student.recipe,
+        "stage_seconds": student.stage_seconds,
+        "critic_trained": student.critic_trained,
+        "mean": float(reward.mean()),
+        "model_minus_rule": paired_interval(reward - rule),
+        "model_minus_compare_model": paired_interval(reward - model),
+        "model_minus_planner": paired_interval(reward - planner),
+        # Sums over the seeds, as the oracle's gap is: the share of the planner's gain over the
+        # compare run's model (and over the rule) that the taught model has.
+        "kept_of_gain_over_compare_model": float((reward - model).sum() / (planner - model).sum()),
+        "kept_of_gain_over_rule": float((reward - rule).sum() / (planner - rule).sum()),
+        "per_seed": [{"seed": s, "model": float(r)} for s, r in zip(seeds, reward, strict=True)],
+    }
+
+
+def distilled_report(args: argparse.Namespace, command: str) -> dict:
+    """Planner-taught models paired with a stored compare run (see the module docstring)."""
+    run = json.loads(args.compare.read_text(encoding="utf-8"))
+    seeds = [x["seed"] for x in run["per_seed"]]
     rule = np.array([x["rule"]["reward"] for x in run["per_seed"]])
     model = np.array([x["model"]["reward"] for x in run["per_seed"]])
     planner = np.array([x["planner"]["reward"] for x in run["per_seed"]])
     # The rule's rewards of the compare run are those the trainer's evaluation paired with: the
     # compare run's model, evaluated by the trainer, must show the same differences.
     reference = load_checkpoint(_model_folder(run["model"])).manifest.evaluation.paired_difference
+    if len(reference.per_seed) != len(seeds):
+        raise SystemExit(f"{run['model']}: evaluated on {len(reference.per_seed)} seeds, the "
+                         f"compare run on {len(seeds)}")
     mismatch = float(np.max(np.abs((model - rule) - np.asarray(reference.per_seed))))
     if reference.versus != run["best_rule"] or mismatch > 1e-6:
         raise SystemExit(f"{run['model']}'s manifest does not match the compare run "
                          f"(largest per-seed difference {mismatch:g})")
-    student_reward = rule + np.asarray(paired.per_seed)
-    gain = planner - model
+    compare = args.compare
+    if compare.is_absolute() and compare.is_relative_to(ROOT):
+        compare = compare.relative_to(ROOT)
     return {
         "command": command,
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
-        "model": student.model_id,
-        "model_command": student.command,
-        "teacher": teacher,
-        "recipe": student.recipe,
-        "stage_seconds": student.stage_seconds,
-        "compare": str(args.compare.relative_to(ROOT) if args.compare.is_absolute() and
-                       args.compare.is_relative_to(ROOT) else args.compare),
+        "compare": str(compare),
         "compare_command": run["command"],
         "compare_model": run["model"],
         "best_rule": run["best_rule"],
@@ -783,17 +806,15 @@ def distilled_report(args: argparse.Namespace, command: str) -> dict:
         "episodes": len(seeds),
         "planner": run["planner"],
         "mean": {"rule": float(rule.mean()), "compare_model": float(model.mean()),
-                 "planner": float(planner.mean()), "model": float(student_reward.mean())},
-        "model_minus_rule": paired_interval(student_reward - rule),
-        "model_minus_compare_model": paired_interval(student_reward - model),
-        "model_minus_planner": paired_interval(student_reward - planner),
-        "planner_minus_compare_model": paired_interval(gain),
-        # Sums over the seeds, as the oracle's gap is: the share of the planner's gain over the
-        # compare run's model (and over the rule) that the taught model has.
-        "kept_of_gain_over_compare_model": float((student_reward - model).sum() / gain.sum()),
-        "kept_of_gain_over_rule": float((student_reward - rule).sum() / (planner - rule).sum()),
-        "per_seed": [{"seed": s, "model": float(r)} for s, r in zip(seeds, student_reward,
-                                                                      strict=True)],
+                 "planner": float(planner.mean())},
+        "planner_minus_compare_model": paired_interval(planner - model),
+        "planner_minus_rule": paired_interval(planner - rule),
+        "compare_model_minus_rule": paired_interval(model - rule),
+        "compare_model_minus_planner": paired_interval(model - planner),
+        "compare_model_kept_of_gain_over_rule": float(
+            (model - rule).sum() / (planner - rule).sum()
+        ),
+        "models": [_taught(name, run, rule, model, planner) for name in args.models],
     }
 
 
@@ -841,56 +862,75 @@ def entry_agreement(models: list[str], futures: int, episodes: int) -> dict:
     }
 
 
+def _teacher_words(taught: dict) -> str:
+    recipe = taught["recipe"] or {}
+    if taught["teacher"] != "planner":
+        return "the critic's policy"
+    ground = "ground on" if recipe.get("planner_ground", True) else "ground off"
+    return f"planner, K={recipe.get('planner_futures')}, {ground}"
+
+
 def distilled_markdown(report: dict) -> str:
-    recipe = report["recipe"] or {}
-    seconds = report["stage_seconds"] or {}
-    minutes = ", ".join(f"{k} {v / 60:.1f}" for k, v in seconds.items())
+    base = report["compare_model"]
     lines = [
         f"<!-- begin {SECTION}-distil -->",
         "## Distilling the planner into the TD3 actor (issue 19, item 3)",
         "",
         f"Written by `{report['command']}`; [`bench/results/planner_distilled.json`]"
-        "(../bench/results/planner_distilled.json). The model: "
-        f"`{' '.join(report['model_command'])}` (teacher `{report['teacher']}`, "
-        f"{recipe.get('planner_futures')} futures per planner decision; minutes per stage: "
-        f"{minutes}). Paired per seed with the compare run `{report['compare_command']}` on "
-        f"held-out seeds {report['seeds'][0]}..{report['seeds'][1]} ({report['episodes']} "
-        "episodes), from the per-seed rewards the model's manifest and that run hold.",
+        "(../bench/results/planner_distilled.json). Each model is made by the command under "
+        "the tables, `python -m trainer train --set teacher=planner` (docs/trainer.md, the site "
+        "recipe): the recipe of `critic-plan-0` with the rollout planner as the actor's "
+        "teacher at entry states (behaviour cloning and DAgger), its rules read from "
+        "`critic-plan-0`'s (the same tuning; its candidate critic comes out identical). Paired "
+        f"per seed with the compare run `{report['compare_command']}` on held-out seeds "
+        f"{report['seeds'][0]}..{report['seeds'][1]} ({report['episodes']} episodes), from "
+        "the per-seed rewards the models' manifests and that run hold.",
         "",
-        "| policy | mean reward |",
-        "|---|---|",
-        f"| rollout planner (ground on), `{report['compare_model']}` elsewhere | "
-        f"{report['mean']['planner']:.2f} |",
-        f"| actor taught by the planner `{report['model']}` | {report['mean']['model']:.2f} |",
-        f"| default model `{report['compare_model']}` | {report['mean']['compare_model']:.2f} |",
-        f"| best rule `{report['best_rule']}` | {report['mean']['rule']:.2f} |",
-        "",
-        "| paired, per episode | mean [95% CI] |",
-        "|---|---|",
-        f"| taught actor - best rule | {_ci(report['model_minus_rule'])} |",
-        f"| taught actor - `{report['compare_model']}` | "
-        f"{_ci(report['model_minus_compare_model'])} |",
-        f"| taught actor - planner | {_ci(report['model_minus_planner'])} |",
-        f"| planner - `{report['compare_model']}` | "
-        f"{_ci(report['planner_minus_compare_model'])} |",
-        "",
-        f"Distillation: tried; the actor keeps {report['kept_of_gain_over_compare_model']:.0%} "
-        f"of the planner's gain over `{report['compare_model']}` and "
-        f"{report['kept_of_gain_over_rule']:.0%} of its gain over the best rule (sums over "
-        "the seeds). "
-        + ("It beats " if report["model_minus_compare_model"]["low"] > 0 else
-           "It does not beat ")
-        + f"`{report['compare_model']}` with the paired 95% interval above 0.",
+        "| policy | teacher | mean reward | - best rule (95% CI) | "
+        f"- `{base}` (95% CI) | - planner (95% CI) | kept of the planner's gain over "
+        f"`{base}` / over the rule |",
+        "|---|---|---|---|---|---|---|",
+        f"| rollout planner (ground on), `{base}` elsewhere | - | "
+        f"{report['mean']['planner']:.2f} | {_ci(report['planner_minus_rule'])} | "
+        f"{_ci(report['planner_minus_compare_model'])} | - | - |",
     ]
+    for t in report["models"]:
+        lines.append(
+            f"| actor `{t['model']}` | {_teacher_words(t)} | {t['mean']:.2f} | "
+            f"{_ci(t['model_minus_rule'])} | {_ci(t['model_minus_compare_model'])} | "
+            f"{_ci(t['model_minus_planner'])} | {t['kept_of_gain_over_compare_model']:.0%} / "
+            f"{t['kept_of_gain_over_rule']:.0%} |"
+        )
+    lines += [
+        f"| default model `{base}` | the critic's policy | {report['mean']['compare_model']:.2f} "
+        f"| {_ci(report['compare_model_minus_rule'])} | - | "
+        f"{_ci(report['compare_model_minus_planner'])} | 0% / "
+        f"{report['compare_model_kept_of_gain_over_rule']:.0%} |",
+        f"| best rule `{report['best_rule']}` | - | {report['mean']['rule']:.2f} | - | - | - "
+        "| - |",
+        "",
+        "Kept: sum over the seeds of (actor - `" + base + "`) over that of (planner - `" + base
+        + "`), and the same over the rule.",
+        "",
+    ]
+    for t in report["models"]:
+        minutes = ", ".join(f"{k} {v / 60:.1f}" for k, v in (t["stage_seconds"] or {}).items())
+        verdict = "beats" if t["model_minus_compare_model"]["low"] > 0 else "does not beat"
+        lines.append(
+            f"- `{t['model']}`: `{' '.join(t['model_command'])}` (minutes per stage: "
+            f"{minutes}). Distillation: tried, the actor keeps "
+            f"{t['kept_of_gain_over_compare_model']:.0%} of the planner's gain over `{base}`; "
+            f"it {verdict} `{base}` with the paired 95% interval above 0."
+        )
     agreement = report.get("agreement")
     if agreement:
-        shares = agreement["share_equal_to_planner"]
         lines += [
             "",
-            f"What the actor copies: at the {agreement['entries']} entry states of "
-            f"{agreement['episodes']} planner-driven validation episodes (seeds "
-            f"{agreement['seeds'][0]}..{agreement['seeds'][1]}; the planner overrules the rule "
-            f"at {agreement['planner_overrules_rule']}), the plan equals the planner's:",
+            f"What the actors copy: at the {agreement['entries']} entry states of "
+            f"{agreement['episodes']} episodes driven by the planner with ground (validation "
+            f"seeds {agreement['seeds'][0]}..{agreement['seeds'][1]}, which no training used; "
+            f"it overrules the rule at {agreement['planner_overrules_rule']} of them), how "
+            "often a plan equals the planner's:",
             "",
             "| model | its own plan | its critic's plan (observed) | own plan = critic's |",
             "|---|---|---|---|",
@@ -898,7 +938,7 @@ def distilled_markdown(report: dict) -> str:
         lines += [
             f"| `{model_id}` | {row['model']:.1%} | {row['critic']:.1%} | "
             f"{row['model_is_critic']:.1%} |"
-            for model_id, row in shares.items()
+            for model_id, row in agreement["share_equal_to_planner"].items()
         ]
     lines.append(f"<!-- end {SECTION}-distil -->")
     return "\n".join(lines) + "\n"
@@ -946,7 +986,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json")
     g.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     d = sub.add_parser("distilled", help="a planner-taught model paired with a compare run")
-    d.add_argument("model", help="model id under models/ or a folder")
+    d.add_argument("models", nargs="+", help="model ids under models/ or folders")
     d.add_argument("--compare", type=Path,
                    default=ROOT / "bench/results/planner_compare_ground.json",
                    help="held-out compare JSON of the planner and the default model")
@@ -987,9 +1027,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "distilled":
         report = distilled_report(args, command)
         if args.agreement_episodes > 0:
-            futures = (report["recipe"] or {}).get("planner_futures") or DEFAULT_FUTURES
+            # The served planner (ground on, the default K): the teacher of the main run.
             report["agreement"] = entry_agreement(
-                [args.model, report["compare_model"]], futures, args.agreement_episodes
+                [*args.models, report["compare_model"]], DEFAULT_FUTURES,
+                args.agreement_episodes,
             )
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")

@@ -21,7 +21,7 @@ def _bench():
 
 
 def _args(model: str, compare: Path) -> argparse.Namespace:
-    return argparse.Namespace(model=model, compare=compare)
+    return argparse.Namespace(models=[model], compare=compare)
 
 
 def test_the_compare_runs_own_model_keeps_nothing_and_matches_the_run():
@@ -31,11 +31,14 @@ def test_the_compare_runs_own_model_keeps_nothing_and_matches_the_run():
     report = bench.distilled_report(_args("critic-plan-0", COMPARE), "test")
     run = json.loads(COMPARE.read_text())
     assert report["episodes"] == 100 and report["seeds"] == [2000000, 2000099]
-    assert report["model_minus_compare_model"]["mean"] == pytest.approx(0.0, abs=1e-9)
-    assert report["kept_of_gain_over_compare_model"] == pytest.approx(0.0, abs=1e-9)
-    assert report["model_minus_rule"]["mean"] == pytest.approx(run["model_minus_rule"]["mean"])
-    assert report["model_minus_planner"]["mean"] == pytest.approx(
+    (taught,) = report["models"]
+    assert taught["model_minus_compare_model"]["mean"] == pytest.approx(0.0, abs=1e-9)
+    assert taught["kept_of_gain_over_compare_model"] == pytest.approx(0.0, abs=1e-9)
+    assert taught["model_minus_rule"]["mean"] == pytest.approx(run["model_minus_rule"]["mean"])
+    assert taught["model_minus_planner"]["mean"] == pytest.approx(
         -run["planner_minus_model"]["mean"])
+    assert report["planner_minus_compare_model"]["mean"] == pytest.approx(
+        run["planner_minus_model"]["mean"])
     text = bench.distilled_markdown(report)
     assert text.startswith("<!-- begin planner-distil -->")
     assert text.rstrip().endswith("<!-- end planner-distil -->")
