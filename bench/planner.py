@@ -821,7 +821,7 @@ def distilled_report(args: argparse.Namespace, command: str) -> dict:
 def entry_agreement(models: list[str], futures: int, episodes: int) -> dict:
     """How often each model's plan, and its critic's, is the planner's at the entry states of
     ``episodes`` planner-driven validation episodes (the states a planner-taught actor is
-    trained on, seeds the training never used): what the actor could copy of its teacher.
+    trained on, on seeds that gave no label): what the actor could copy of its teacher.
     The planner is the teacher of ``teacher: planner``: over the first model's tuned urgency
     rule, ``futures`` futures, the ground read from the stroke before."""
     checkpoints = [load_checkpoint(_model_folder(m)) for m in models]
@@ -928,9 +928,10 @@ def distilled_markdown(report: dict) -> str:
             "",
             f"What the actors copy: at the {agreement['entries']} entry states of "
             f"{agreement['episodes']} episodes driven by the planner with ground (validation "
-            f"seeds {agreement['seeds'][0]}..{agreement['seeds'][1]}, which no training used; "
-            f"it overrules the rule at {agreement['planner_overrules_rule']} of them), how "
-            "often a plan equals the planner's:",
+            f"seeds {agreement['seeds'][0]}..{agreement['seeds'][1]}: no label came from them, "
+            "they only chose the best DAgger round; the planner overrules the rule at "
+            f"{agreement['planner_overrules_rule']} of them), how often a plan equals the "
+            "planner's:",
             "",
             "| model | its own plan | its critic's plan (observed) | own plan = critic's |",
             "|---|---|---|---|",
