@@ -756,7 +756,13 @@ def _taught(name: str, run: dict, rule: np.ndarray, model: np.ndarray,
                          f"{run['best_rule']}")
     reward = rule + np.asarray(paired.per_seed)
     recipe = student.recipe or {}
+    # The actor stage's own record: how many DAgger rounds ran (--max-minutes may cut them).
+    kept = student.validation.kept_seed if student.validation is not None else 0
+    actor_file = _model_folder(name) / "stages" / "3-actor" / f"seed-{kept}" / "summary.json"
+    actor = json.loads(actor_file.read_text(encoding="utf-8")) if actor_file.is_file() else {}
     return {
+        "dagger_rounds_done": actor["rounds"] - 1 if "rounds" in actor else None,
+        "best_round": actor.get("best_round"),
         "model": student.model_id,
         "model_command": student.command,
         "teacher": recipe.get("teacher"),
@@ -920,7 +926,10 @@ def distilled_markdown(report: dict) -> str:
             f"- `{t['model']}`: `{' '.join(t['model_command'])}` (minutes per stage: "
             f"{minutes}). Distillation: tried, the actor keeps "
             f"{t['kept_of_gain_over_compare_model']:.0%} of the planner's gain over `{base}`; "
-            f"it {verdict} `{base}` with the paired 95% interval above 0."
+            f"it {verdict} `{base}` with the paired 95% interval above 0. DAgger rounds run: "
+            f"{t['dagger_rounds_done']} of {(t['recipe'] or {}).get('dagger_rounds')} (the "
+            f"actor of round {t['best_round']} kept), "
+            f"{(t['recipe'] or {}).get('grad_steps')} gradient steps a round."
         )
     agreement = report.get("agreement")
     if agreement:
