@@ -7,6 +7,9 @@ paired held-out comparison and latency.
     python bench/planner.py latency [--states 300] [--rounds 3]
         [--out bench/results/planner_latency.json]
     python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
+    python bench/planner.py distilled MODEL [MODEL ...]
+        [--compare bench/results/planner_compare_ground.json] [--agreement-episodes N]
+        [--out bench/results/planner_distilled.json] [--doc docs/results.md]
 
 ``compare`` plays, on the same seeds (``tbmsim.evaluation.TEST_SEED_BASE`` by default), the
 model's site's best rule, the model alone and the planner policy the service answers with
@@ -26,6 +29,15 @@ the same entry states. The service's planner has the defaults of ``tbmsim.planne
 is asserted.
 
 ``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
+
+``distilled`` pairs models taught by the planner (``python -m trainer train --set
+teacher=planner``) with a held-out ``compare`` run, seed by seed, without playing an episode
+again: the model's manifest holds its reward minus the best rule's on each held-out seed, the
+compare run every policy's reward on the same seeds. It checks that the two agree where they
+overlap (the same seeds and rule, and the compare run's model minus rule equal to that model's
+own manifest to 1e-6), then reports each new model against the rule, the compare run's model and
+the planner, and how much of the planner's gain over that model it keeps. With ``--doc`` it
+rewrites the section between ``<!-- begin planner-distil -->`` and ``<!-- end planner-distil -->``.
 """
 
 from __future__ import annotations
@@ -51,6 +63,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from serving import free_port, percentiles, post_bytes, read_response, stop, wait_ready  # noqa: E402
 
+from tbmsim.actions import decode  # noqa: E402
 from tbmsim.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
 from tbmsim.env import CutterChangingEnv  # noqa: E402
 from tbmsim.evaluation import (  # noqa: E402
@@ -726,7 +739,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "rollouts' continuation (the rule after the first stroke, one step of policy "
         "iteration) and the one-stroke reading of the ground (the UCS stays uncertain; the "
         "service stores one previous stroke) are the next levers. Distilling the planner into "
-        "the TD3 actor was not tried.",
+        "the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]
@@ -786,6 +799,223 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     return "\n".join(lines) + "\n"
 
 
+def _taught(name: str, run: dict, rule: np.ndarray, model: np.ndarray,
+            planner: np.ndarray) -> dict:
+    """One planner-taught model against the compare run's policies, seed by seed."""
+    student = load_checkpoint(_model_folder(name)).manifest
+    evaluation = student.evaluation
+    if evaluation is None or evaluation.paired_difference is None:
+        raise SystemExit(f"{name}: its manifest has no held-out evaluation")
+    paired = evaluation.paired_difference
+    seeds = [x["seed"] for x in run["per_seed"]]
+    if evaluation.seed != seeds[0] or paired.n != len(seeds) or seeds != list(
+        range(seeds[0], seeds[0] + len(seeds))
+    ):
+        raise SystemExit(f"{name}: evaluated on {paired.n} seeds from {evaluation.seed}, "
+                         f"the compare run on {len(seeds)} from {seeds[0]}")
+    if paired.versus != run["best_rule"]:
+        raise SystemExit(f"{name} is paired with {paired.versus}, the compare run with "
+                         f"{run['best_rule']}")
+    reward = rule + np.asarray(paired.per_seed)
+    recipe = student.recipe or {}
+    # The actor stage's own record: how many DAgger rounds ran (--max-minutes may cut them).
+    kept = student.validation.kept_seed if student.validation is not None else 0
+    actor_file = _model_folder(name) / "stages" / "3-actor" / f"seed-{kept}" / "summary.json"
+    actor = json.loads(actor_file.read_text(encoding="utf-8")) if actor_file.is_file() else {}
+    return {
+        "dagger_rounds_done": actor["rounds"] - 1 if "rounds" in actor else None,
+        "best_round": actor.get("best_round"),
+        "model": student.model_id,
+        "model_command": student.command,
+        "teacher": recipe.get("teacher"),
+        "recipe": student.recipe,
+        "stage_seconds": student.stage_seconds,
+        "critic_trained": student.critic_trained,
+        "mean": float(reward.mean()),
+        "model_minus_rule": paired_interval(reward - rule),
+        "model_minus_compare_model": paired_interval(reward - model),
+        "model_minus_planner": paired_interval(reward - planner),
+        # Sums over the seeds, as the oracle's gap is: the share of the planner's gain over the
+        # compare run's model (and over the rule) that the taught model has.
+        "kept_of_gain_over_compare_model": float((reward - model).sum() / (planner - model).sum()),
+        "kept_of_gain_over_rule": float((reward - rule).sum() / (planner - rule).sum()),
+        "per_seed": [{"seed": s, "model": float(r)} for s, r in zip(seeds, reward, strict=True)],
+    }
+
+
+def distilled_report(args: argparse.Namespace, command: str) -> dict:
+    """Planner-taught models paired with a stored compare run (see the module docstring)."""
+    run = json.loads(args.compare.read_text(encoding="utf-8"))
+    seeds = [x["seed"] for x in run["per_seed"]]
+    rule = np.array([x["rule"]["reward"] for x in run["per_seed"]])
+    model = np.array([x["model"]["reward"] for x in run["per_seed"]])
+    planner = np.array([x["planner"]["reward"] for x in run["per_seed"]])
+    # The rule's rewards of the compare run are those the trainer's evaluation paired with: the
+    # compare run's model, evaluated by the trainer, must show the same differences.
+    reference = load_checkpoint(_model_folder(run["model"])).manifest.evaluation.paired_difference
+    if len(reference.per_seed) != len(seeds):
+        raise SystemExit(f"{run['model']}: evaluated on {len(reference.per_seed)} seeds, the "
+                         f"compare run on {len(seeds)}")
+    mismatch = float(np.max(np.abs((model - rule) - np.asarray(reference.per_seed))))
+    if reference.versus != run["best_rule"] or mismatch > 1e-6:
+        raise SystemExit(f"{run['model']}'s manifest does not match the compare run "
+                         f"(largest per-seed difference {mismatch:g})")
+    compare = args.compare
+    if compare.is_absolute() and compare.is_relative_to(ROOT):
+        compare = compare.relative_to(ROOT)
+    return {
+        "command": command,
+        "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        "compare": str(compare),
+        "compare_command": run["command"],
+        "compare_model": run["model"],
+        "best_rule": run["best_rule"],
+        "seeds": [seeds[0], seeds[-1]],
+        "episodes": len(seeds),
+        "planner": run["planner"],
+        "mean": {"rule": float(rule.mean()), "compare_model": float(model.mean()),
+                 "planner": float(planner.mean())},
+        "planner_minus_compare_model": paired_interval(planner - model),
+        "planner_minus_rule": paired_interval(planner - rule),
+        "compare_model_minus_rule": paired_interval(model - rule),
+        "compare_model_minus_planner": paired_interval(model - planner),
+        "compare_model_kept_of_gain_over_rule": float(
+            (model - rule).sum() / (planner - rule).sum()
+        ),
+        "models": [_taught(name, run, rule, model, planner) for name in args.models],
+    }
+
+
+def entry_agreement(models: list[str], futures: int, episodes: int) -> dict:
+    """How often each model's plan, and its critic's, is the planner's at the entry states of
+    ``episodes`` planner-driven validation episodes (the states a planner-taught actor is
+    trained on, on seeds that gave no label): what the actor could copy of its teacher.
+    The planner is the teacher of ``teacher: planner``: over the first model's tuned urgency
+    rule, ``futures`` futures, the ground read from the stroke before."""
+    checkpoints = [load_checkpoint(_model_folder(m)) for m in models]
+    first = checkpoints[0]
+    site, n = first.site_config, first.n_cutters
+    planner = RolloutPlanner(first.feature_rule, site, futures=futures)
+    env = CutterChangingEnv(config=site)
+    entries = overruled = 0
+    same = {c.model_id: {"model": 0, "critic": 0, "model_is_critic": 0} for c in checkpoints}
+    for seed in range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes):
+        life, _ = env.reset(seed=seed)
+        previous = None
+        for _ in range(site.strokes_per_episode):
+            decision = planner.decide(life, previous=previous)
+            plan = first.feature_critic(life) if decision is None else decision.plan
+            if decision is not None:
+                entries += 1
+                overruled += decision.overrules_rule
+                for c in checkpoints:
+                    own = decode(c.predict(c.observe(life)), n)
+                    critic = c.feature_critic(life)
+                    row = same[c.model_id]
+                    row["model"] += own == plan
+                    row["critic"] += critic == plan
+                    row["model_is_critic"] += own == critic
+            previous = life
+            life, *_ = env.step_plan(plan)
+    return {
+        "episodes": episodes,
+        "seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes - 1],
+        "futures": futures,
+        "entries": entries,
+        "planner_overrules_rule": overruled,
+        "share_equal_to_planner": {
+            model_id: {k: v / max(1, entries) for k, v in row.items()}
+            for model_id, row in same.items()
+        },
+    }
+
+
+def _teacher_words(taught: dict) -> str:
+    recipe = taught["recipe"] or {}
+    if taught["teacher"] != "planner":
+        return "the critic's policy"
+    ground = "ground on" if recipe.get("planner_ground", True) else "ground off"
+    return f"planner, K={recipe.get('planner_futures')}, {ground}"
+
+
+def distilled_markdown(report: dict) -> str:
+    base = report["compare_model"]
+    lines = [
+        f"<!-- begin {SECTION}-distil -->",
+        "## Distilling the planner into the TD3 actor (issue 19, item 3)",
+        "",
+        f"Written by `{report['command']}`; [`bench/results/planner_distilled.json`]"
+        "(../bench/results/planner_distilled.json). Each model is made by the command under "
+        "the tables, `python -m trainer train --set teacher=planner` (docs/trainer.md, the site "
+        "recipe): the recipe of `critic-plan-0` with the rollout planner as the actor's "
+        "teacher at entry states (behaviour cloning and DAgger), its rules read from "
+        "`critic-plan-0`'s (the same tuning; its candidate critic comes out identical). Paired "
+        f"per seed with the compare run `{report['compare_command']}` on held-out seeds "
+        f"{report['seeds'][0]}..{report['seeds'][1]} ({report['episodes']} episodes), from "
+        "the per-seed rewards the models' manifests and that run hold.",
+        "",
+        "| policy | teacher | mean reward | - best rule (95% CI) | "
+        f"- `{base}` (95% CI) | - planner (95% CI) | kept of the planner's gain over "
+        f"`{base}` / over the rule |",
+        "|---|---|---|---|---|---|---|",
+        f"| rollout planner (ground on), `{base}` elsewhere | - | "
+        f"{report['mean']['planner']:.2f} | {_ci(report['planner_minus_rule'])} | "
+        f"{_ci(report['planner_minus_compare_model'])} | - | - |",
+    ]
+    for t in report["models"]:
+        lines.append(
+            f"| actor `{t['model']}` | {_teacher_words(t)} | {t['mean']:.2f} | "
+            f"{_ci(t['model_minus_rule'])} | {_ci(t['model_minus_compare_model'])} | "
+            f"{_ci(t['model_minus_planner'])} | {t['kept_of_gain_over_compare_model']:.0%} / "
+            f"{t['kept_of_gain_over_rule']:.0%} |"
+        )
+    lines += [
+        f"| default model `{base}` | the critic's policy | {report['mean']['compare_model']:.2f} "
+        f"| {_ci(report['compare_model_minus_rule'])} | - | "
+        f"{_ci(report['compare_model_minus_planner'])} | 0% / "
+        f"{report['compare_model_kept_of_gain_over_rule']:.0%} |",
+        f"| best rule `{report['best_rule']}` | - | {report['mean']['rule']:.2f} | - | - | - "
+        "| - |",
+        "",
+        "Kept: sum over the seeds of (actor - `" + base + "`) over that of (planner - `" + base
+        + "`), and the same over the rule.",
+        "",
+    ]
+    for t in report["models"]:
+        minutes = ", ".join(f"{k} {v / 60:.1f}" for k, v in (t["stage_seconds"] or {}).items())
+        verdict = "beats" if t["model_minus_compare_model"]["low"] > 0 else "does not beat"
+        lines.append(
+            f"- `{t['model']}`: `{' '.join(t['model_command'])}` (minutes per stage: "
+            f"{minutes}). Distillation: tried, the actor keeps "
+            f"{t['kept_of_gain_over_compare_model']:.0%} of the planner's gain over `{base}`; "
+            f"it {verdict} `{base}` with the paired 95% interval above 0. DAgger rounds run: "
+            f"{t['dagger_rounds_done']} of {(t['recipe'] or {}).get('dagger_rounds')} (the "
+            f"actor of round {t['best_round']} kept), "
+            f"{(t['recipe'] or {}).get('grad_steps')} gradient steps a round."
+        )
+    agreement = report.get("agreement")
+    if agreement:
+        lines += [
+            "",
+            f"What the actors copy: at the {agreement['entries']} entry states of "
+            f"{agreement['episodes']} episodes driven by the planner with ground (validation "
+            f"seeds {agreement['seeds'][0]}..{agreement['seeds'][1]}: no label came from them, "
+            "they only chose the best DAgger round; the planner overrules the rule at "
+            f"{agreement['planner_overrules_rule']} of them), how often a plan equals the "
+            "planner's:",
+            "",
+            "| model | its own plan | its critic's plan (observed) | own plan = critic's |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| `{model_id}` | {row['model']:.1%} | {row['critic']:.1%} | "
+            f"{row['model_is_critic']:.1%} |"
+            for model_id, row in agreement["share_equal_to_planner"].items()
+        ]
+    lines.append(f"<!-- end {SECTION}-distil -->")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -829,6 +1059,16 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_gap.json")
     g.add_argument("--latency", type=Path, default=ROOT / "bench/results/planner_latency.json")
     g.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    d = sub.add_parser("distilled", help="a planner-taught model paired with a compare run")
+    d.add_argument("models", nargs="+", help="model ids under models/ or folders")
+    d.add_argument("--compare", type=Path,
+                   default=ROOT / "bench/results/planner_compare_ground.json",
+                   help="held-out compare JSON of the planner and the default model")
+    d.add_argument("--agreement-episodes", type=int, default=0,
+                   help="planner-driven validation episodes whose entry states count how often "
+                   "the model's plan is the planner's (0: none)")
+    d.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_distilled.json")
+    d.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
     table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
     table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
@@ -857,6 +1097,20 @@ def main(argv: list[str] | None = None) -> int:
         text = gap_markdown(report, sorted(ROOT.glob(args.validation)), quoted)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-causal")
+        print(text)
+    elif args.command == "distilled":
+        report = distilled_report(args, command)
+        if args.agreement_episodes > 0:
+            # The served planner (ground on, the default K): the teacher of the main run.
+            report["agreement"] = entry_agreement(
+                [*args.models, report["compare_model"]], DEFAULT_FUTURES,
+                args.agreement_episodes,
+            )
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        text = distilled_markdown(report)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-distil")
         print(text)
     elif args.command == "table":
         files = []
