@@ -22,7 +22,7 @@ from app.api.deps import keys_configured
 from app.api.routes import feedback, health, history, models, pages, recommend
 from app.core import limits
 from app.core.config import Settings
-from app.core.logging import RequestLog, RequestsInProgress, configure_access_log
+from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
@@ -87,9 +87,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.database = database
     app.state.registry = registry
     app.state.advisor = advisor
-    app.state.writer = RecommendationWriter(
-        database, requests_in_progress=app.state.requests_in_progress
-    )
+    app.state.writer = RecommendationWriter(database)
     log.info(
         "serving with database %s, models from %s, baselines: %s",
         database.engine.url.render_as_string(hide_password=True),
@@ -141,7 +139,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
-    app.state.requests_in_progress = RequestsInProgress()
     errors.install(app)
     if settings.cors_origins:
         app.add_middleware(
@@ -158,7 +155,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Added last, so outermost: even a refused oversized body gets its log line and request id.
     limits.install(app, settings.max_body_bytes)
     openapi.install(app, settings)
-    app.add_middleware(RequestLog, in_progress=app.state.requests_in_progress)
+    app.add_middleware(RequestLog)
     return app
 
 

@@ -16,9 +16,8 @@ Variants (each a full app with its own fresh SQLite file, built by ``app.main.cr
   Prometheus metrics); FastAPI's and Starlette's own stay.
 - ``advice-cached``: the advisor answers each state from a cache filled in the warm-up round:
   the request without the model, the rule and the scoring.
-- ``store-thread``: every recommendation handed to the writer thread, also when the request is
-  alone (where the service commits it on the event loop's thread, ``app.db.writer``): what
-  the hand-off costs.
+- ``store-inline``: the recommendation is inserted and committed on the event loop's thread,
+  not handed to the writer thread: what the hand-off itself costs.
 - ``store-skipped``: nothing is stored (the writer answers at once): what storing costs.
 - ``bare``: all of the above taken out at once.
 
@@ -38,6 +37,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 from serving import pick_model, states  # noqa: E402
 
-VARIANTS = ("service", "no-middleware", "advice-cached", "store-thread", "store-skipped", "bare")
+VARIANTS = ("service", "no-middleware", "advice-cached", "store-inline", "store-skipped", "bare")
 SERVICE_MIDDLEWARE = ("RequestLog", "BodySizeLimit", "CachedHandlerMetrics")
 
 
@@ -58,18 +58,26 @@ class _SkippedStore:
     def __init__(self, writer: Any) -> None:
         self._writer = writer
 
-    async def store_from_loop(self, row: dict[str, Any]) -> None:
-        return None
+    def submit(self, row: dict[str, Any]) -> Future[None]:
+        done: Future[None] = Future()
+        done.set_result(None)
+        return done
+
+    async def committed(self, done: Future[None]) -> None:
+        done.result()
 
     def close(self) -> None:
         self._writer.close()
 
 
-class _ThreadStore(_SkippedStore):
-    """The service's writer, but every row handed to its thread (``store-thread``)."""
+class _InlineStore(_SkippedStore):
+    """The service's writer, but each row committed on the calling (event loop) thread."""
 
-    async def store_from_loop(self, row: dict[str, Any]) -> None:
-        await self._writer.committed(self._writer.submit(row))
+    def submit(self, row: dict[str, Any]) -> Future[None]:
+        done: Future[None] = Future()
+        # The writer's own batch commit (its error handling and all), called directly.
+        self._writer._commit([(row, done)])
+        return done
 
 
 def _cached_advice(advise: Callable[..., Any]) -> Callable[..., Any]:
@@ -180,8 +188,8 @@ def _patch_started(name: str, app: Any) -> None:
         state.advisor.advise = _cached_advice(state.advisor.advise)
     if name in ("store-skipped", "bare"):
         state.writer = _SkippedStore(state.writer)
-    elif name == "store-thread":
-        state.writer = _ThreadStore(state.writer)
+    elif name == "store-inline":
+        state.writer = _InlineStore(state.writer)
 
 
 def _bodies(lives: list[list[float]], tag: str, count: int) -> list[bytes]:

@@ -80,35 +80,14 @@ def _request_id(scope: Scope) -> str:
     return uuid.uuid4().hex
 
 
-class RequestsInProgress:
-    """How many HTTP requests the app is serving right now, as :class:`RequestLog` counts them
-    (on the event loop's thread): the recommendation writer commits a lone request's row on the
-    loop instead of handing it to its thread (``app.db.writer``)."""
-
-    def __init__(self) -> None:
-        self.now = 0
-
-    def __call__(self) -> int:
-        return self.now
-
-
 class RequestLog:
-    def __init__(self, app: ASGIApp, in_progress: RequestsInProgress | None = None) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self.in_progress = in_progress if in_progress is not None else RequestsInProgress()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        in_progress = self.in_progress
-        in_progress.now += 1
-        try:
-            await self._logged(scope, receive, send)
-        finally:
-            in_progress.now -= 1
-
-    async def _logged(self, scope: Scope, receive: Receive, send: Send) -> None:
         start = time.perf_counter()
         request_id = _request_id(scope)
         info: dict[str, Any] = {"request_id": request_id, "model_id": None}

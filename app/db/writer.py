@@ -6,14 +6,6 @@ service at one fsync per request, and concurrent requests queue on the lock in S
 handler, which sleeps. Here a request hands its row to the writer and waits until the batch
 holding it is committed, so an answer still means "stored durably", but 16 concurrent requests
 share one fsync.
-
-A request that is alone (no other request in progress in the app) and finds the writer idle,
-on SQLite whose recent commits were fast, commits its row itself on the event loop's thread
-(:meth:`RecommendationWriter.store_from_loop`): handing one row to the thread and waking the
-loop again costs about as much as the commit (two wake-ups: 0.1 ms of CPU per request in
-``bench/recommend_breakdown.py``'s ``store-thread``, 0.4-0.8 ms on busy cores), and with nothing
-else in progress the loop has nothing to do meanwhile. A slow disk's commit (an fsync of
-milliseconds) would stall the loop, so then every row goes to the thread.
 """
 
 from __future__ import annotations
@@ -23,8 +15,6 @@ import logging
 import queue
 import sqlite3
 import threading
-import time
-from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
 
@@ -36,10 +26,6 @@ from app.db.session import Database
 log = logging.getLogger(__name__)
 
 MAX_BATCH = 256
-# A commit the loop's thread may wait for: recent commits (a moving average) faster than this.
-LOOP_COMMIT_MAX_S = 0.001
-# Weight of the latest commit in that average.
-_COMMIT_TIME_WEIGHT = 0.2
 _STOP = object()
 _INSERT = Recommendation.__table__.insert()
 
@@ -62,56 +48,14 @@ def _keyed(row: dict[str, Any]) -> bool:
 
 
 class RecommendationWriter:
-    def __init__(
-        self,
-        database: Database,
-        store_timeout_s: float = 30.0,
-        requests_in_progress: Callable[[], int] | None = None,
-    ) -> None:
-        """``requests_in_progress``: how many HTTP requests the app is serving now (the one
-        asking included); without it no row is committed on the loop's thread."""
+    def __init__(self, database: Database, store_timeout_s: float = 30.0) -> None:
         self.database = database
         self.store_timeout_s = store_timeout_s
         self._sqlite = _SqliteInsert(database) if database.backend == "sqlite" else None
-        self._requests_in_progress = requests_in_progress
         self._queue: queue.Queue[Any] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="recommendation-writer", daemon=True)
         self._accepting = True
-        # Rows handed to the thread and not yet committed (or failed): read on the loop.
-        self._unsettled = 0
-        self._unsettled_lock = threading.Lock()
-        # Moving average of commit times, both paths (a float store is atomic in CPython).
-        self._commit_s = 0.0
-        self.loop_commits = 0
         self._thread.start()
-
-    async def store_from_loop(self, row: dict[str, Any]) -> None:
-        """Store one recommendation from the event loop, returning once it is committed (raise
-        if it was not, as :meth:`committed` does): on the loop's own thread when the request is
-        alone and the writer idle (module docstring), else through the writer thread."""
-        if self._may_commit_on_loop():
-            lock = self.database.write_lock
-            # Never wait on the loop for another thread's write (a feedback transaction).
-            if lock.acquire(blocking=False):  # type: ignore[attr-defined]
-                try:
-                    done: Future[None] = Future()
-                    self._timed_commit([(row, done)])
-                finally:
-                    lock.release()  # type: ignore[attr-defined]
-                self.loop_commits += 1
-                done.result()
-                return
-        await self.committed(self.submit(row))
-
-    def _may_commit_on_loop(self) -> bool:
-        return (
-            self._sqlite is not None
-            and self._accepting
-            and self._requests_in_progress is not None
-            and self._requests_in_progress() <= 1
-            and self._unsettled == 0
-            and self._commit_s < LOOP_COMMIT_MAX_S
-        )
 
     def store(self, row: dict[str, Any]) -> None:
         """Insert one recommendation; return once it is committed (raise if it was not)."""
@@ -123,15 +67,8 @@ class RecommendationWriter:
         if not self._accepting:
             raise WriterStoppedError("the service is shutting down")
         done: Future[None] = Future()
-        with self._unsettled_lock:
-            self._unsettled += 1
-        done.add_done_callback(self._settled)
         self._queue.put((row, done))
         return done
-
-    def _settled(self, _done: Future[None]) -> None:
-        with self._unsettled_lock:
-            self._unsettled -= 1
 
     async def committed(self, done: Future[None]) -> None:
         """Wait on the event loop, without a worker thread, for a :meth:`submit`'s commit (raise
@@ -163,15 +100,7 @@ class RecommendationWriter:
                     stopping = True
                     break
                 batch.append(item)
-            self._timed_commit(batch)
-
-    def _timed_commit(self, batch: list[tuple[dict[str, Any], Future[None]]]) -> None:
-        start = time.perf_counter()
-        try:
             self._commit(batch)
-        finally:
-            took = time.perf_counter() - start
-            self._commit_s += _COMMIT_TIME_WEIGHT * (took - self._commit_s)
 
     def _commit(self, batch: list[tuple[dict[str, Any], Future[None]]]) -> None:
         try:

@@ -10,7 +10,7 @@ import sys
 
 from reliability_support import ACTIVE_ID, ROOT
 
-VARIANTS = ["service", "no-middleware", "advice-cached", "store-thread", "store-skipped", "bare"]
+VARIANTS = ["service", "no-middleware", "advice-cached", "store-inline", "store-skipped", "bare"]
 
 
 def test_breakdown_short_run(rel_models, tmp_path):

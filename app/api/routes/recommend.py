@@ -364,7 +364,8 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
     answer = Recommendation.__pydantic_serializer__.to_json(recommendation, by_alias=True)
     row["answer"] = JsonText(answer.decode())
     try:
-        await services.writer.store_from_loop(row)
+        pending = services.writer.submit(row)
+        await services.writer.committed(pending)
     except StrokeTakenError:
         # A concurrent request (another client's retry, another worker) stored this key first.
         assert body.tbm_id is not None and body.stroke is not None
