@@ -1016,6 +1016,16 @@ def distilled_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _write_report(path: Path, report: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+
+
+def _quoted_latency(path: Path) -> dict | None:
+    """The latency run a doc section quotes, when its file is there."""
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -1078,22 +1088,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.episodes < 2:
             parser.error("--episodes: at least 2 for a paired interval")
         report = compare(args, command)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
-        quoted = None
-        if args.latency.is_file():
-            quoted = json.loads(args.latency.read_text(encoding="utf-8"))
+        _write_report(args.out, report)
+        quoted = _quoted_latency(args.latency)
         text = markdown(report, quoted)
         if args.doc is not None:
             write_section(args.doc, text)
         print(text)
     elif args.command == "gap":
         report = gap_report(args, command)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
-        quoted = None
-        if args.latency.is_file():
-            quoted = json.loads(args.latency.read_text(encoding="utf-8"))
+        _write_report(args.out, report)
+        quoted = _quoted_latency(args.latency)
         text = gap_markdown(report, sorted(ROOT.glob(args.validation)), quoted)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-causal")
@@ -1106,8 +1110,7 @@ def main(argv: list[str] | None = None) -> int:
                 [*args.models, report["compare_model"]], DEFAULT_FUTURES,
                 args.agreement_episodes,
             )
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        _write_report(args.out, report)
         text = distilled_markdown(report)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-distil")
@@ -1124,8 +1127,7 @@ def main(argv: list[str] | None = None) -> int:
         print(text)
     else:
         report = latency(args, command)
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
+        _write_report(args.out, report)
         print(json.dumps({k: v for k, v in report.items() if k != "command"}, indent=1))
     return 0
 

@@ -32,6 +32,7 @@ import argparse
 import asyncio
 import json
 import os
+import shlex
 import statistics
 import sys
 import tempfile
@@ -304,8 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         measure(variants, lives, args.requests, args.rounds, database_dir, args.models_dir,
                 checkpoint.model_id)
     )
-    command = "python bench/recommend_breakdown.py" + "".join(
-        f" {a}" for a in (argv if argv is not None else sys.argv[1:])
+    command = shlex.join(
+        ["python", "bench/recommend_breakdown.py", *(sys.argv[1:] if argv is None else argv)]
     )
     report = {
         "benchmark": "POST /recommend in process (ASGI, no sockets): the service next to "
