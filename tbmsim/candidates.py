@@ -201,10 +201,15 @@ class CriticRule:
         horizons: Sequence[float],
         span_horizons: Sequence[float],
         life_levels: Sequence[float],
+        inputs_are_observation: bool = False,
     ) -> None:
         """``critic_inputs``: the critic's input vector (float32) for a state and the rule's plan
         for it (computed once per state), the observation blocks ``input_features`` it was
-        trained on; ``wear``: the site's mean wear per stroke per cutter (for the candidates)."""
+        trained on; ``wear``: the site's mean wear per stroke per cutter (for the candidates).
+        ``inputs_are_observation``: True when ``critic_inputs`` is exactly
+        ``build_observation(input_features, life, wear=wear, rule=<the rule's plan>)``; an
+        observation that starts with those blocks then hands them over (``inputs``) instead of
+        having them built twice per request."""
         expected = family_names(horizons, span_horizons, life_levels)
         if list(families) != expected:
             raise ValueError(f"families {list(families)} do not match the candidates {expected}")
@@ -228,6 +233,7 @@ class CriticRule:
         self.horizons = tuple(horizons)
         self.span_horizons = tuple(span_horizons)
         self.life_levels = tuple(life_levels)
+        self.inputs_are_observation = bool(inputs_are_observation)
         self.overruled = 0
 
     @property
@@ -242,10 +248,14 @@ class CriticRule:
         """History-free: nothing to remember (the rules' interface)."""
 
     def scored_candidates(
-        self, life: np.ndarray, rule_plan: Plan | None = None
+        self,
+        life: np.ndarray,
+        rule_plan: Plan | None = None,
+        inputs: np.ndarray | None = None,
     ) -> list[tuple[Candidate, float]]:
         """Every candidate of an entry state with its predicted advantage (the rule's: 0);
-        ``rule_plan``: the rule's plan for this state when the caller has it already."""
+        ``rule_plan``: the rule's plan for this state when the caller has it already;
+        ``inputs``: ``critic_inputs(life, rule_plan)`` when the caller has built them."""
         life = np.asarray(life, dtype=np.float64)
         if rule_plan is None:
             rule_plan = self.rule(life)
@@ -254,7 +264,9 @@ class CriticRule:
         )
         if len(candidates) == 1:
             return [(candidates[0], 0.0)]
-        predicted = self.predict(self.critic_inputs(life, rule_plan))
+        if inputs is None:
+            inputs = self.critic_inputs(life, rule_plan)
+        predicted = self.predict(inputs)
         return [(candidates[0], 0.0)] + [
             (c, float(predicted[self.index[c.name]])) for c in candidates[1:]
         ]
@@ -272,12 +284,15 @@ class CriticRule:
     def __call__(self, observation: np.ndarray) -> Plan:
         return self.plan_given(observation, None)
 
-    def plan_given(self, observation: np.ndarray, rule_plan: Plan | None) -> Plan:
-        """The plan for a state whose rule plan the caller may know already (None: not)."""
+    def plan_given(
+        self, observation: np.ndarray, rule_plan: Plan | None, inputs: np.ndarray | None = None
+    ) -> Plan:
+        """The plan for a state whose rule plan the caller may know already (None: not), and
+        perhaps the critic's inputs for it (:meth:`scored_candidates`)."""
         life = np.asarray(observation, dtype=np.float64)
         if life.min() > 0.0:
             return self.rule(life) if rule_plan is None else rule_plan
-        scored = self.scored_candidates(life, rule_plan)
+        scored = self.scored_candidates(life, rule_plan, inputs)
         if len(scored) == 1:
             return scored[0][0].plan
         values = [value for _, value in scored[1:]]

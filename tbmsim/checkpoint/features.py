@@ -295,6 +295,7 @@ def critic_rule(
         horizons=critic.horizons,
         span_horizons=critic.span_horizons,
         life_levels=critic.life_levels,
+        inputs_are_observation=True,
     )
 
 
@@ -335,6 +336,15 @@ class Observer:
         self.critic = critic if "critic_plan" in features else None
         # A critic over this very rule starts from the rule's plan: one rule call per state.
         self._critic_over_rule = self.critic is not None and getattr(critic, "rule", None) is rule
+        # The recipe's observation is the critic's own inputs and then its plan: where the critic
+        # builds its inputs as this observer builds those blocks, they are built once per state
+        # and shared (the service asks for one state per request).
+        self._critic_inputs_first = (
+            self._critic_over_rule
+            and getattr(critic, "inputs_are_observation", False)
+            and features == (*critic.input_features, "critic_plan")
+            and ("strokes_left" not in features or np.array_equal(critic.wear, self.wear))
+        )
 
     @property
     def plain(self) -> bool:
@@ -382,6 +392,8 @@ class Observer:
                 known = plan
                 if rule is not None:
                     rule = lambda _state: known  # noqa: E731 - one plan for both blocks
+                if self._critic_inputs_first:
+                    return self._with_critic_plan(np.asarray(life, dtype=np.float64), known)
                 if critic is not None and self._critic_over_rule:
                     chooser = self.critic
                     critic = lambda state: chooser.plan_given(state, known)  # noqa: E731
@@ -393,6 +405,22 @@ class Observer:
             rule=rule,
             critic=critic,
         )
+
+
+    def _with_critic_plan(self, life: np.ndarray, rule_plan: Plan) -> np.ndarray:
+        """One state's observation when it is the critic's inputs and then the critic's plan:
+        the same values as :func:`build_observation` of all the blocks (each block is cast to
+        float32 value by value either way)."""
+        inputs = build_observation(
+            self.features[:-1], life, wear=self.wear, rule=lambda _state: rule_plan
+        )
+        plan = self.critic.plan_given(life, rule_plan, inputs)
+        observation = np.zeros(inputs.shape[0] + self.n_cutters, dtype=np.float32)
+        observation[: inputs.shape[0]] = inputs
+        acted = plan.acted_on
+        if acted:
+            observation[inputs.shape[0] + np.asarray(list(acted))] = 1.0
+        return observation
 
 
 class FeatureObservation(gym.ObservationWrapper):

@@ -402,3 +402,44 @@ def test_the_numpy_forward_picks_the_modules_plans(site):
                 critic_rule.predict(inputs), reference.predict(inputs), rtol=0, atol=1e-5
             )
         assert overruled > 0  # the comparison covers states where the critic decides
+
+
+def test_the_shared_critic_inputs_give_the_observation_built_block_by_block():
+    """The recipe's observation (the critic's inputs, then its plan) is built once per state
+    from blocks the critic shares; it must equal every block built on its own."""
+    checkpoint = load_checkpoint(Path(__file__).resolve().parents[2] / "models" / "critic-plan-0")
+    observer = checkpoint.observer
+    assert observer._critic_inputs_first
+    rng = np.random.default_rng(5)
+    lives = rng.uniform(0.0, 1.0, (300, checkpoint.n_cutters))
+    lives[lives < 0.08] = 0.0
+    lives[:20] = np.maximum(lives[:20], 0.01)  # states where nobody enters
+    critic, rule = observer.critic, observer.rule
+    entries = 0
+    for life in lives:
+        known = rule(life)
+        by_blocks = build_observation(
+            observer.features,
+            life,
+            wear=observer.wear,
+            rule=lambda _state, known=known: known,
+            critic=lambda state, known=known: critic.plan_given(state, known),
+        )
+        shared = checkpoint.observe(life)
+        assert shared.dtype == np.float32
+        np.testing.assert_array_equal(shared, by_blocks)
+        np.testing.assert_array_equal(checkpoint.observe(life, rule_plan=known), by_blocks)
+        entries += life.min() <= 0.0
+    assert entries > 200
+
+
+def test_a_critic_with_inputs_of_its_own_builds_them_itself(site):
+    """Without ``inputs_are_observation`` the critic's inputs are its own function's: the
+    observation does not hand it the blocks it built."""
+    from tbmsim.checkpoint.features import Observer
+
+    critic_rule = _critic_rule(site, _critic(site.n_cutters, {}), margin=0.0)
+    features = (*INPUTS, "critic_plan")
+    assert not Observer(site, features, critic_rule.rule, critic_rule)._critic_inputs_first
+    critic_rule.inputs_are_observation = True
+    assert Observer(site, features, critic_rule.rule, critic_rule)._critic_inputs_first

@@ -252,6 +252,7 @@ def critic_policy(
         horizons=families.horizons,
         span_horizons=families.span_horizons,
         life_levels=families.life_levels,
+        inputs_are_observation=True,
     )
 
 
