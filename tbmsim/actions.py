@@ -32,6 +32,7 @@ __all__ = [
     "apply_plan",
     "apply_targets",
     "decode",
+    "decode_clear_targets",
     "decode_targets",
     "encode",
     "encode_targets",
@@ -410,6 +411,48 @@ def _decode_targets_kernel(action, threshold, targets):  # pragma: no cover - co
         targets[i] = _row_target(action, i * n, n, threshold)
 
 
+@numba.njit(cache=True, nogil=True)
+def _clear_targets_kernel(action, threshold, close_call, targets):  # pragma: no cover - compiled
+    n = targets.shape[0]
+    for i in range(n):
+        base = i * n
+        best = -np.inf
+        second = -np.inf
+        for j in range(n):
+            v = action[base + j]
+            if v != v:
+                return False
+            if v > best:
+                second = best
+                best = v
+            elif v > second:
+                second = v
+        if not np.isfinite(best) or abs(best - threshold) < close_call:
+            return False
+        if best >= threshold - close_call and best - second < close_call:
+            return False
+        targets[i] = _row_target(action, base, n, threshold)
+    return True
+
+
+def decode_clear_targets(
+    action: np.ndarray, n_cutters: int, close_call: float
+) -> np.ndarray | None:
+    """:func:`decode_targets` of an action that is a near copy of another (the numpy actor's
+    of torch's, equal to float32 rounding), or None where a row is a close call: its largest
+    value within ``close_call`` of the threshold or of the row's second largest, or not a
+    finite number. Where no row is, the near copy decodes as the original does. One compiled
+    pass over the rows."""
+    flat = np.ascontiguousarray(_float_action(action))
+    if flat.shape[0] != n_cutters * n_cutters:
+        raise ValueError(f"action: expected {n_cutters * n_cutters} values, got {flat.shape[0]}")
+    targets = np.empty(n_cutters, dtype=np.intp)
+    threshold = flat.dtype.type(ACT_THRESHOLD)
+    if not _clear_targets_kernel(flat, threshold, float(close_call), targets):
+        return None
+    return targets
+
+
 def warm_up_kernels() -> None:
     """Compile (or load from numba's cache) the kernels for every action precision now, so that
     the first stroke or request does not pay for it (about 3 s cold, 0.3 s cached)."""
@@ -417,6 +460,7 @@ def warm_up_kernels() -> None:
     for dtype in (np.float32, np.float64):
         decode_and_apply(np.zeros(4, dtype=dtype), state)
         decode_targets(np.zeros(4, dtype=dtype), 2)
+        decode_clear_targets(np.zeros(4, dtype=dtype), 2, 1e-3)
     apply_targets_fast(state, np.full(2, LEAVE))
 
 

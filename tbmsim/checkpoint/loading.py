@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from pydantic import ValidationError
 
-from tbmsim.actions import ACT_THRESHOLD, Plan, decode
+from tbmsim.actions import Plan, decode, decode_clear_targets
 from tbmsim.candidates import CriticRule
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.features import (
@@ -188,18 +188,11 @@ class Checkpoint:
         else:
             np.add(action, 1.0, out=action)  # SB3's rescaling, as in predict
             np.subtract(action, 1.0, out=action)
-        rows = action.reshape(n, n)
-        if n > 1:
-            top = np.partition(rows, -2, axis=1)
-            best, second = top[:, -1], top[:, -2]
-        else:  # one cutter: no second value to tie with
-            best, second = rows[:, 0], np.full(1, -np.inf, dtype=rows.dtype)
-        close = (np.abs(best - ACT_THRESHOLD) < CLOSE_CALL) | (
-            (best >= ACT_THRESHOLD - CLOSE_CALL) & (best - second < CLOSE_CALL)
-        )
-        if close.any() or not np.isfinite(best).all():
+        targets = decode_clear_targets(action, n, CLOSE_CALL)
+        if targets is None:
             action = self.predict(observation)
-        return action, decode(action, n)
+            return action, decode(action, n)
+        return action, Plan.from_targets(targets)
 
     @functools.cached_property
     def _action_low(self) -> np.ndarray:

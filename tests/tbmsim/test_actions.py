@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 
 from tbmsim.actions import (
+    ACT_THRESHOLD,
+    LEAVE,
     Move,
     Plan,
     PlanError,
@@ -11,6 +13,7 @@ from tbmsim.actions import (
     apply_targets,
     apply_targets_fast,
     decode,
+    decode_clear_targets,
     decode_targets,
     encode,
     moves_to_json,
@@ -227,3 +230,61 @@ def test_the_plan_json_codec_round_trips_and_names_what_is_wrong():
         assert str(err.value) == message
     with pytest.raises(PlanError, match="^performed: replace and move"):
         plan_from_json({"replace": None}, "performed")
+
+
+def _close_rows_spelled_out(action: np.ndarray, n: int, close_call: float) -> bool:
+    """Whether any row is a close call, row by row as decode_clear_targets words it."""
+    for row in np.asarray(action, dtype=np.float64).reshape(n, n):
+        if np.isnan(row).any() or not np.isfinite(row.max()):
+            return True
+        ordered = np.sort(row)
+        best = ordered[-1]
+        second = ordered[-2] if n > 1 else -np.inf
+        if abs(best - ACT_THRESHOLD) < close_call:
+            return True
+        if best >= ACT_THRESHOLD - close_call and best - second < close_call:
+            return True
+    return False
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_clear_targets_are_decode_targets_unless_a_row_is_a_close_call(dtype):
+    rng = np.random.default_rng(3)
+    n, close_call = 6, 0.02
+    cleared = 0
+    for _ in range(3000):
+        action = rng.uniform(0.7, 1.0, n * n).astype(dtype)
+        targets = decode_clear_targets(action, n, close_call)
+        assert (targets is None) == _close_rows_spelled_out(action, n, close_call)
+        if targets is not None:
+            cleared += 1
+            np.testing.assert_array_equal(targets, decode_targets(action, n))
+    assert 100 < cleared < 2900  # both outcomes are exercised
+
+
+@pytest.mark.parametrize(
+    "row, clear",
+    [
+        ([0.95, 0.95, 0.1], False),  # a tie at the top
+        ([0.95, 0.9495, 0.1], False),  # best and second within the close call
+        ([0.95, 0.9, 0.1], True),  # the second at the threshold does not matter
+        ([0.9004, 0.1, 0.1], False),  # the best at the threshold
+        ([0.5, 0.5, 0.1], True),  # a tie far below the threshold leaves the cutter alone
+        ([np.nan, 0.1, 0.1], False),
+        ([np.inf, 0.1, 0.1], False),
+        ([-np.inf, 0.95, 0.1], True),
+    ],
+)
+def test_close_calls_of_one_row(row, clear):
+    action = np.full(9, 0.1)
+    action[:3] = row
+    targets = decode_clear_targets(action, 3, 1e-3)
+    assert (targets is not None) == clear
+    if clear:
+        np.testing.assert_array_equal(targets, decode_targets(action, 3))
+
+
+def test_one_cutter_has_no_second_value_to_tie_with():
+    np.testing.assert_array_equal(decode_clear_targets(np.array([0.95]), 1, 1e-3), [0])
+    np.testing.assert_array_equal(decode_clear_targets(np.array([0.2]), 1, 1e-3), [LEAVE])
+    assert decode_clear_targets(np.array([0.9]), 1, 1e-3) is None
