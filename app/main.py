@@ -29,6 +29,7 @@ from app.services.advisor import Advisor
 from app.services.planner import warm_up_planner
 from app.services.registry import FleetError, ModelRegistry
 from tbmsim.actions import warm_up_kernels
+from tbmsim.checkpoint.networks import warm_up_network_kernels
 
 log = logging.getLogger("app")
 STATIC_DIR = Path(__file__).resolve().parent / "static"
@@ -77,6 +78,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         raise
     # The plan kernels compile or load on first use: pay it here, not in the first request.
     warm_up_kernels()
+    warm_up_network_kernels()  # the critic's values of plans
     warm_up_planner()  # the rollout kernel of POST /recommend's planner option
     try:
         advisor = Advisor(settings.rule_settings)

@@ -11,7 +11,10 @@ float32 rounding, not bit for bit (the sums run in another order): the actor
 (:class:`NumpyActor`; on this machine OpenBLAS's matrix-vector product takes a third of the time
 of torch's MKL one for the 256 x 1,681 output layer), and Q of whole plans (:class:`PlanCritic`),
 with the critic's first layer folded around the plans' encoding: that encoding is -1 everywhere
-but one +1 per acting cutter, so the first layer is a constant plus a few of its columns.
+but one +1 per acting cutter, so the first layer is a constant plus a few of its columns. Its
+layers are compiled loops (:func:`_plan_first_layer`, :func:`_dense_row`): for three plans
+they take half the time of numpy's calls, whose per-call cost and OpenBLAS's small
+matrix-matrix product dominate at that size.
 """
 
 from __future__ import annotations
@@ -22,12 +25,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numba
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["NumpyActor", "PlanCritic", "PolicyNetworks", "TARGET_PREFIXES", "build_networks"]
+__all__ = [
+    "NumpyActor",
+    "PlanCritic",
+    "PolicyNetworks",
+    "TARGET_PREFIXES",
+    "build_networks",
+    "warm_up_network_kernels",
+]
 
 # SB3's target networks: not saved (not needed to act, and they would double the file).
 TARGET_PREFIXES = ("actor_target.", "critic_target.")
@@ -101,10 +112,87 @@ def _forward_steps(module: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
     return forward
 
 
+_NO_ACTIVATION = 0
+_ACTIVATIONS = {"relu": 1, "tanh": 2}
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _activate(value, activation):  # pragma: no cover - compiled
+    if activation == 1:
+        # NaN passes, as through torch's ReLU.
+        return value if (value > 0 or value != value) else np.float32(0.0)
+    if activation == 2:
+        return np.tanh(value)
+    return value
+
+
+@numba.njit(cache=True, nogil=True)
+def _dense_row(x, weight_t, bias, activation, out):  # pragma: no cover - compiled
+    """``out = activation(x @ weight_t + bias)`` for one row, float32 in and out. The sums run
+    in float64 and are rounded once (torch's float32 sums round at every step, so this is the
+    module's value to its own rounding), and a row of ``weight_t`` whose input is 0 is never
+    read: after a ReLU half the inputs are, and the weights are most of the memory a request
+    touches."""
+    n_out = weight_t.shape[1]
+    acc = np.empty(n_out, dtype=np.float64)
+    for k in range(n_out):
+        acc[k] = bias[k]
+    for i in range(x.shape[0]):
+        xi = np.float64(x[i])
+        if xi != 0.0:
+            for k in range(n_out):
+                acc[k] += xi * weight_t[i, k]
+    for k in range(n_out):
+        out[k] = _activate(np.float32(acc[k]), activation)
+
+
+@numba.njit(cache=True, nogil=True)
+def _plan_first_layer(
+    obs, obs_weight_t, bias, act_columns, indices, offsets, activation, out
+):  # pragma: no cover - compiled
+    """The critic's first layer for each plan (:class:`PlanCritic`): the observation's part
+    once, then per plan ``offsets[r]:offsets[r + 1]`` of ``indices``, the columns of its acting
+    cutters; summed in float64 as :func:`_dense_row`."""
+    n_out = obs_weight_t.shape[1]
+    base = np.empty(n_out, dtype=np.float64)
+    for k in range(n_out):
+        base[k] = bias[k]
+    for i in range(obs.shape[0]):
+        xi = np.float64(obs[i])
+        if xi != 0.0:
+            for k in range(n_out):
+                base[k] += xi * obs_weight_t[i, k]
+    acc = np.empty(n_out, dtype=np.float64)
+    for r in range(offsets.shape[0] - 1):
+        for k in range(n_out):
+            acc[k] = base[k]
+        for j in range(offsets[r], offsets[r + 1]):
+            column = indices[j]
+            for k in range(n_out):
+                acc[k] += act_columns[column, k]
+        for k in range(n_out):
+            out[r, k] = _activate(np.float32(acc[k]), activation)
+
+
+def warm_up_network_kernels() -> None:
+    """Compile (or load from numba's cache) the layers' kernels now, not on the first request."""
+    weight = np.ones((2, 2), dtype=np.float32)
+    bias = np.zeros(2, dtype=np.float32)
+    out = np.empty(2, dtype=np.float32)
+    _dense_row(np.ones(2, dtype=np.float32), weight, bias, 1, out)
+    hidden = np.empty((1, 2), dtype=np.float32)
+    _plan_first_layer(
+        np.ones(2, dtype=np.float32), weight, np.zeros(2), weight, np.zeros(1, dtype=np.intp),
+        np.array([0, 1], dtype=np.intp), 1, hidden,
+    )
+
+
 class NumpyActor:
     """The actor's forward pass (a Sequential of Linear, ReLU and Tanh) in numpy, float32 as the
     module: its output to float32 rounding. The weights are copied, transposed, when the
-    checkpoint loads (a loaded checkpoint's weights never change)."""
+    checkpoint loads (a loaded checkpoint's weights never change). OpenBLAS's matrix-vector
+    product, not a compiled loop like :func:`_dense_row`: the 256 x 1,681 output layer is
+    memory-bound and BLAS reads it faster."""
 
     def __init__(self, module: nn.Module) -> None:
         self.steps: list[tuple[np.ndarray, np.ndarray] | str] = []
@@ -162,44 +250,49 @@ class PlanCritic:
         self.observation_size = observation_size
         self._obs_weight_t = np.ascontiguousarray(first[:, :observation_size].T, dtype=np.float32)
         acts = first[:, observation_size:]
-        # The encoding of "nothing acts" (-1 everywhere), summed in float64 once: 1,681 terms.
-        self._bias = (layers[0].bias.detach().numpy() - acts.sum(axis=1)).astype(np.float32)
+        # The encoding of "nothing acts" (-1 everywhere), summed in float64 once: 1,681 terms;
+        # kept in float64, the first layer's sums are (_plan_first_layer).
+        self._bias = layers[0].bias.detach().numpy() - acts.sum(axis=1)
         # Row k: twice the column of encoding index k, what turning its -1 into +1 adds.
         self._act_columns = np.ascontiguousarray(2.0 * acts.T, dtype=np.float32)
         self._rest = [
-            (np.ascontiguousarray(layer.weight.detach().numpy().T), layer.bias.detach().numpy())
+            (
+                np.ascontiguousarray(layer.weight.detach().numpy().T),
+                np.ascontiguousarray(layer.bias.detach().numpy()),
+            )
             for layer in layers[1:]
         ]
         self._tanh = activation == "tanh"
 
-    def _activate(self, hidden: np.ndarray) -> np.ndarray:
-        if self._tanh:
-            return np.tanh(hidden, out=hidden)
-        return np.maximum(hidden, 0.0, out=hidden)
-
     def values(self, observation: np.ndarray, acting: Sequence[Sequence[int]]) -> np.ndarray:
         """Q for each plan, a plan given as its encoding indices (``cutter * n + target`` of
-        each acting cutter, each cutter at most once): float32, one per plan."""
+        each acting cutter, each cutter at most once): float32, one per plan. Compiled passes
+        (:func:`_plan_first_layer`, then :func:`_dense_row` per plan and layer)."""
         obs = np.asarray(observation, dtype=np.float32).reshape(-1)
         if obs.shape[0] != self.observation_size:
             raise ValueError(
                 f"observation: expected {self.observation_size} values, got {obs.shape[0]}"
             )
-        base = obs @ self._obs_weight_t
-        base += self._bias
-        hidden = np.empty((len(acting), base.shape[0]), dtype=np.float32)
-        for row, indices in enumerate(acting):
-            if len(indices):
-                np.add(base, self._act_columns[list(indices)].sum(axis=0), out=hidden[row])
-            else:
-                hidden[row] = base
-        self._activate(hidden)
+        offsets = np.zeros(len(acting) + 1, dtype=np.intp)
+        offsets[1:] = np.cumsum([len(indices) for indices in acting])
+        flat = np.fromiter(
+            (k for indices in acting for k in indices), dtype=np.intp, count=int(offsets[-1])
+        )
+        if flat.size and (flat.min() < 0 or flat.max() >= self._act_columns.shape[0]):
+            last_index = self._act_columns.shape[0] - 1
+            raise ValueError(f"acting: an encoding index is outside 0..{last_index}")
+        hidden = np.empty((len(acting), self._bias.shape[0]), dtype=np.float32)
+        activation = _ACTIVATIONS["tanh" if self._tanh else "relu"]
+        _plan_first_layer(
+            np.ascontiguousarray(obs), self._obs_weight_t, self._bias, self._act_columns, flat,
+            offsets, activation, hidden,
+        )
         last = len(self._rest) - 1
         for k, (weight_t, bias) in enumerate(self._rest):
-            hidden = hidden @ weight_t
-            hidden += bias
-            if k < last:
-                self._activate(hidden)
+            out = np.empty((hidden.shape[0], weight_t.shape[1]), dtype=np.float32)
+            for row in range(hidden.shape[0]):
+                _dense_row(hidden[row], weight_t, bias, activation if k < last else 0, out[row])
+            hidden = out
         return hidden.reshape(-1)
 
 

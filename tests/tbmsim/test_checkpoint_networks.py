@@ -212,3 +212,17 @@ def test_a_close_call_is_decided_by_torch(default_model, monkeypatch):
     action, _ = default_model.predict_plan(observation)
     assert action[3 * n + 7] == pytest.approx(0.999, abs=1e-6)
     assert not np.array_equal(action, exact)
+
+
+def test_plan_critic_refuses_an_encoding_index_outside_the_action():
+    obs_size, hidden = 2 * N, 8
+    networks = build_networks(
+        "TD3", "relu", [hidden, hidden], [hidden, hidden], obs_size, N * N,
+        _weights(1, obs_size, N * N, hidden),
+    )
+    observation = np.zeros(obs_size, dtype=np.float32)
+    for bad in (-1, N * N):
+        with pytest.raises(ValueError, match="encoding index"):
+            networks.plan_critic.values(observation, [[0], [bad]])
+    # No plan acts: the constant of the folded first layer alone.
+    assert networks.plan_critic.values(observation, [[]]).shape == (1,)
