@@ -20,6 +20,7 @@ from tbmsim.actions import Move, Plan, apply_plan
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import TRAIN_SEED_BASE
 from tbmsim.geology import generate_geology
+from tbmsim.rollout import urgency_mask
 
 __all__ = [
     "Policy",
@@ -256,26 +257,32 @@ class UrgencyRule(_Rule):
         life = np.asarray(observation, dtype=np.float64)
         if life.min() > 0:
             return Plan()
-        wear = np.asarray(self.wear)
+        wear = _wear_array(self.wear)
         if wear.shape != life.shape:
             raise ValueError(
                 f"observation: {life.shape[0]} cutters, the rule's wear is for {wear.shape[0]}"
             )
-        broken = life <= 0
-        worn = ~broken & (life < np.minimum(wear * self.horizon, 1.0))
-        if worn.any():
-            soonest = float((life[worn] / wear[worn]).min())
-            both = np.flatnonzero(broken | worn)
-            alone = np.flatnonzero(broken)
-            extra_span = (both.max() - both.min()) - (alone.max() - alone.min())
-            if soonest >= self.urgency + self.span_bonus * (1 - extra_span / len(life)):
-                worn[:] = False
-        return Plan.from_sorted(tuple(np.flatnonzero(broken | worn).tolist()))
+        # The rollouts' compiled rule (tbmsim.rollout): the comparisons of the docstring in one
+        # pass, a fraction of numpy's per-call cost on one state.
+        renew = np.empty(life.shape[0], dtype=np.bool_)
+        urgency_mask(
+            np.ascontiguousarray(life), wear, float(self.horizon), float(self.urgency),
+            float(self.span_bonus), renew,
+        )
+        return Plan.from_sorted(tuple(np.flatnonzero(renew).tolist()))
 
 
 @lru_cache(maxsize=1)
 def _default_site_wear() -> tuple[float, ...]:
     return tuple(mean_wear_per_stroke(SiteConfig()).tolist())
+
+
+@lru_cache(maxsize=64)
+def _wear_array(wear: tuple[float, ...]) -> np.ndarray:
+    """A rule's mean wear as an array, made once per site (a rule is called per request)."""
+    array = np.asarray(wear, dtype=np.float64)
+    array.flags.writeable = False
+    return array
 
 
 RULE_KINDS: dict[str, type[_Rule]] = {

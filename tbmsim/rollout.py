@@ -37,6 +37,7 @@ __all__ = [
     "ground_positions",
     "last_rotations",
     "sample_futures",
+    "urgency_mask",
     "urgency_rollout_returns",
 ]
 
@@ -191,7 +192,7 @@ def futures_rng(seed: int, life: np.ndarray) -> np.random.Generator:
 
 
 @numba.njit(cache=True, nogil=True)
-def _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask):  # pragma: no cover
+def urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask):  # pragma: no cover
     """``tbmsim.policies.UrgencyRule`` on a state with a cutter at 0, into ``mask``."""
     n = state.shape[0]
     any_worn = False
@@ -268,7 +269,7 @@ def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python 
                     if s == 0:
                         mask[:] = first_masks[c]
                     else:
-                        _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask)
+                        urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask)
                     c_rw = 0.0
                     lo, hi = n, -1
                     for i in range(n):

@@ -152,6 +152,47 @@ def test_urgency_rule_bundles_worn_cutters_only_when_they_are_urgent():
     assert generous(life) == Plan(replace=(3, 39, 40))
 
 
+def _urgency_spelled_out(rule, life: np.ndarray) -> Plan:
+    """The urgency rule as its docstring words it, in numpy (the rule itself is compiled)."""
+    wear = np.asarray(rule.wear)
+    if life.min() > 0:
+        return Plan()
+    broken = life <= 0
+    worn = ~broken & (life < np.minimum(wear * rule.horizon, 1.0))
+    if worn.any():
+        soonest = float((life[worn] / wear[worn]).min())
+        both = np.flatnonzero(broken | worn)
+        alone = np.flatnonzero(broken)
+        extra_span = (both.max() - both.min()) - (alone.max() - alone.min())
+        if soonest >= rule.urgency + rule.span_bonus * (1 - extra_span / len(life)):
+            worn[:] = False
+    return Plan(tuple(np.flatnonzero(broken | worn).tolist()))
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {},
+        {"horizon": 25, "urgency": 2, "span_bonus": 0},
+        {"horizon": 200, "urgency": 30, "span_bonus": 60},
+    ],
+)
+def test_the_compiled_urgency_rule_is_the_rule_spelled_out(params):
+    from tbmsim.policies import UrgencyRule, mean_wear_per_stroke
+
+    wear = tuple(mean_wear_per_stroke(SiteConfig(), episodes=5).tolist())
+    rule = UrgencyRule(wear=wear, **params)
+    rng = np.random.default_rng(11)
+    taken_along = 0
+    for _ in range(2000):
+        life = rng.uniform(0.0, 0.3, 41) ** rng.uniform(0.5, 2.0)
+        life[rng.random(41) < 0.05] = 0.0
+        expected = _urgency_spelled_out(rule, life)
+        assert rule(life) == expected
+        taken_along += len(expected.replace) > int(np.count_nonzero(life <= 0))
+    assert taken_along > 100  # the bundling branch is exercised, not only the broken cutters
+
+
 def test_site_rules_use_the_sites_cutters():
     from tbmsim.policies import UrgencyRule
 
