@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+import numba
 import numpy as np
 import torch
 from torch import nn
@@ -27,6 +28,7 @@ __all__ = [
     "Candidate",
     "CandidateCritic",
     "CriticRule",
+    "candidate_masks",
     "candidate_plans",
     "family_names",
 ]
@@ -65,6 +67,77 @@ class _Families:
     span_horizons: np.ndarray  # (s, 1)
     life_levels: np.ndarray  # (l, 1)
     fills: tuple[tuple[float, float], ...] = ()
+
+    @functools.cached_property
+    def flat_horizons(self) -> np.ndarray:
+        return np.ascontiguousarray(self.horizons.reshape(-1))
+
+    @functools.cached_property
+    def flat_span_horizons(self) -> np.ndarray:
+        return np.ascontiguousarray(self.span_horizons.reshape(-1))
+
+    @functools.cached_property
+    def flat_life_levels(self) -> np.ndarray:
+        return np.ascontiguousarray(self.life_levels.reshape(-1))
+
+    @functools.cached_property
+    def fill_soon(self) -> np.ndarray:
+        return np.asarray([soon for soon, _ in self.fills], dtype=np.float64)
+
+    @functools.cached_property
+    def fill_within(self) -> np.ndarray:
+        return np.asarray([within for _, within in self.fills], dtype=np.float64)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _family_masks(
+    life, wear, horizons, span_horizons, life_levels, fill_soon, fill_within, masks
+):  # pragma: no cover - compiled; checked against the families spelled out in numpy
+    """Row by row the cutters each family renews (:func:`candidate_plans`' docstring), every row
+    with the cutters at 0: "broken", then each horizon, each span horizon, each life level and
+    each fill, in that order."""
+    n = life.shape[0]
+    # Strokes each cutter lasts at mean wear; 0 for a cutter at 0 (a cutter that never wears
+    # lasts forever: life / 0 is inf).
+    left = np.empty(n, dtype=np.float64)
+    lo, hi = -1, -1
+    for i in range(n):
+        if life[i] <= 0.0:
+            left[i] = 0.0
+            if lo < 0:
+                lo = i
+            hi = i
+        else:
+            left[i] = life[i] / wear[i]
+    if lo < 0:
+        lo, hi = 0, n - 1
+    row = 0
+    for i in range(n):
+        masks[row, i] = life[i] <= 0.0
+    row += 1
+    for h in range(horizons.shape[0]):
+        for i in range(n):
+            masks[row, i] = life[i] <= 0.0 or left[i] < horizons[h]
+        row += 1
+    for h in range(span_horizons.shape[0]):
+        for i in range(n):
+            masks[row, i] = life[i] <= 0.0 or (lo <= i <= hi and left[i] < span_horizons[h])
+        row += 1
+    for v in range(life_levels.shape[0]):
+        for i in range(n):
+            masks[row, i] = life[i] <= 0.0 or life[i] < life_levels[v]
+        row += 1
+    for f in range(fill_soon.shape[0]):
+        first, last = -1, -1
+        for i in range(n):
+            if life[i] <= 0.0 or left[i] < fill_soon[f]:
+                if first < 0:
+                    first = i
+                last = i
+        for i in range(n):
+            base = life[i] <= 0.0 or left[i] < fill_soon[f]
+            masks[row, i] = base or (first <= i <= last and left[i] < fill_within[f])
+        row += 1
 
 
 @functools.lru_cache(maxsize=64)
@@ -109,54 +182,55 @@ def candidate_plans(
     anyway, filled). A family whose plan equals an earlier one is left out. Moves are not
     offered: a move costs beta (0.65) of a cutter's weight against alpha (0.1) for a
     replacement and has never paid in this site."""
+    distinct = candidate_masks(life, rule_plan, wear, horizons, span_horizons, life_levels, fills)
+    return [Candidate("rule", rule_plan)] + [
+        Candidate(name, _renewing(mask)) for name, mask in distinct
+    ]
+
+
+def _renewing(mask: np.ndarray) -> Plan:
+    return Plan.from_sorted(tuple(np.flatnonzero(mask).tolist()))
+
+
+def candidate_masks(
+    life: np.ndarray,
+    rule_plan: Plan,
+    wear: np.ndarray,
+    horizons: Sequence[float] = (10, 25, 50, 100, 200),
+    span_horizons: Sequence[float] = (100, 300),
+    life_levels: Sequence[float] = (0.3, 0.5),
+    fills: Sequence[tuple[float, float]] = (),
+) -> list[tuple[str, np.ndarray]]:
+    """:func:`candidate_plans` after the rule's own, without building the plans: each distinct
+    family's name with the cutters its plan renews (a boolean row). A critic that picks one
+    family needs the one plan only."""
     families = _families(
         tuple(horizons), tuple(span_horizons), tuple(life_levels), _pairs(fills)
     )
-    life = np.asarray(life, dtype=np.float64)
-    wear = np.asarray(wear, dtype=np.float64)
+    life = np.ascontiguousarray(life, dtype=np.float64)
+    wear = np.ascontiguousarray(wear, dtype=np.float64)
+    if life.ndim != 1 or wear.shape != life.shape:
+        raise ValueError(
+            f"life and wear: one value per cutter each, got shapes {life.shape} and {wear.shape}"
+        )
     n = len(life)
-    zero = life <= 0.0
-    # Strokes each cutter lasts at mean wear; 0 for a cutter at 0.
-    if wear.min() > 0:
-        strokes_left = life / wear
-        strokes_left[zero] = 0.0
-    else:
-        with np.errstate(divide="ignore"):
-            strokes_left = np.where(zero, 0.0, life / wear)
-    at_zero = np.flatnonzero(zero)
-    lo, hi = (at_zero[0], at_zero[-1]) if at_zero.size else (0, n - 1)
-    h, k = len(families.horizons), len(families.span_horizons)
-    levels = len(families.life_levels)
-    masks = np.empty((1 + h + k + levels + len(families.fills), n), dtype=bool)
-    masks[0] = zero
-    np.less(strokes_left, families.horizons, out=masks[1 : 1 + h])
-    span = masks[1 + h : 1 + h + k]
-    np.less(strokes_left, families.span_horizons, out=span)
-    span[:, :lo] = False
-    span[:, hi + 1 :] = False
-    np.less(life, families.life_levels, out=masks[1 + h + k : 1 + h + k + levels])
-    for row, (soon, fill) in zip(masks[1 + h + k + levels :], families.fills, strict=True):
-        base = zero | (strokes_left < soon)
-        inside = np.flatnonzero(base)
-        np.less(strokes_left, fill, out=row)
-        if inside.size:
-            row[: inside[0]] = False
-            row[inside[-1] + 1 :] = False
-        else:
-            row[:] = False
-        row |= base
-    masks |= zero
-    out = [Candidate("rule", rule_plan)]
+    masks = np.empty((len(families.names), n), dtype=np.bool_)
+    # One compiled pass for all the families (each numpy call here costs about a microsecond,
+    # and this runs per request at an entry).
+    _family_masks(
+        life, wear, families.flat_horizons, families.flat_span_horizons,
+        families.flat_life_levels, families.fill_soon, families.fill_within, masks,
+    )
     rule_mask = np.zeros(n, dtype=bool)
     rule_mask[list(rule_plan.replace)] = True
     seen = {rule_mask.tobytes()}
-    # Runs per request at an entry: a Plan is built only for a family's first distinct mask.
+    distinct = []
     for name, mask in zip(families.names, masks, strict=True):
         key = mask.tobytes()
         if key not in seen:
             seen.add(key)
-            out.append(Candidate(name, Plan.from_sorted(tuple(np.flatnonzero(mask).tolist()))))
-    return out
+            distinct.append((name, mask))
+    return distinct
 
 
 class CandidateCritic(nn.Module):
@@ -290,17 +364,25 @@ class CriticRule:
         """The plan for a state whose rule plan the caller may know already (None: not), and
         perhaps the critic's inputs for it (:meth:`scored_candidates`)."""
         life = np.asarray(observation, dtype=np.float64)
+        if rule_plan is None:
+            rule_plan = self.rule(life)
         if life.min() > 0.0:
-            return self.rule(life) if rule_plan is None else rule_plan
-        scored = self.scored_candidates(life, rule_plan, inputs)
-        if len(scored) == 1:
-            return scored[0][0].plan
-        values = [value for _, value in scored[1:]]
+            return rule_plan
+        # scored_candidates' choice, with only the chosen family's plan built (per request).
+        families = candidate_masks(
+            life, rule_plan, self.wear, self.horizons, self.span_horizons, self.life_levels
+        )
+        if not families:
+            return rule_plan
+        if inputs is None:
+            inputs = self.critic_inputs(life, rule_plan)
+        predicted = self.predict(inputs)
+        values = [float(predicted[self.index[name]]) for name, _ in families]
         best = int(np.argmax(values))
         if values[best] > self.margin:
             self.overruled += 1
-            return scored[1 + best][0].plan
-        return scored[0][0].plan
+            return _renewing(families[best][1])
+        return rule_plan
 
     def describe(self) -> dict[str, Any]:
         """The parameters a manifest's ``feature_critic`` records (besides the weights file)."""

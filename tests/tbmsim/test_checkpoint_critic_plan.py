@@ -95,10 +95,11 @@ def test_candidates_start_with_the_rules_plan_and_are_distinct():
     assert by_name["life<0.5"].replace == (5, 39, 40)
 
 
-def _candidates_one_by_one(life, rule_plan, wear, horizons, span_horizons, life_levels):
+def _candidates_one_by_one(life, rule_plan, wear, horizons, span_horizons, life_levels, fills=()):
     """The families spelled out one at a time, as their docstring words them."""
     zero = life <= 0
-    left = np.where(zero, 0.0, life / wear)
+    with np.errstate(divide="ignore", invalid="ignore"):  # 0/0 of a still cutter at 0
+        left = np.where(zero, 0.0, life / wear)
     at_zero = np.flatnonzero(zero)
     inside = np.zeros(len(life), dtype=bool)
     if len(at_zero):
@@ -109,6 +110,13 @@ def _candidates_one_by_one(life, rule_plan, wear, horizons, span_horizons, life_
     families += [(f"fails<{h:g}", zero | (left < h)) for h in horizons]
     families += [(f"span fails<{h:g}", zero | (inside & (left < h))) for h in span_horizons]
     families += [(f"life<{v:g}", zero | (life < v)) for v in life_levels]
+    for soon, within in fills:
+        base = zero | (left < soon)
+        covered = np.zeros(len(life), dtype=bool)
+        if base.any():
+            first, last = np.flatnonzero(base)[[0, -1]]
+            covered[first : last + 1] = True
+        families.append((f"fails<{soon:g} fill<{within:g}", base | (covered & (left < within))))
     out, seen = [("rule", rule_plan)], [rule_plan]
     for name, mask in families:
         plan = Plan(tuple(int(i) for i in range(len(life)) if mask[i]))
@@ -119,11 +127,19 @@ def _candidates_one_by_one(life, rule_plan, wear, horizons, span_horizons, life_
 
 
 @pytest.mark.parametrize(
-    "levels", [LEVELS, {"horizons": [], "span_horizons": [], "life_levels": []}]
+    "levels",
+    [
+        LEVELS,
+        {"horizons": [], "span_horizons": [], "life_levels": []},
+        {**LEVELS, "fills": [(3.0, 60.0), (25.0, 100.0)]},
+    ],
 )
-def test_candidates_match_the_families_spelled_out_one_by_one(levels):
+@pytest.mark.parametrize("still", [False, True])
+def test_candidates_match_the_families_spelled_out_one_by_one(levels, still):
     rule = UrgencyRule(**RULE["params"])
-    wear = np.asarray(rule.wear)
+    wear = np.array(rule.wear)
+    if still:
+        wear[[0, 7, 40]] = 0.0  # cutters that never wear last forever
     rng = np.random.default_rng(11)
     for _ in range(300):
         life = rng.random(41) ** rng.uniform(0.3, 4.0)
@@ -152,6 +168,33 @@ def test_the_critic_rule_takes_a_candidate_only_above_the_margin():
     assert not block[1].any()
     with pytest.raises(ValueError, match="critic_plan needs the critic"):
         build_observation(["critic_plan"], life)
+
+
+@pytest.mark.parametrize("margin", [-1.0, 0.0, 0.05])
+def test_the_critic_rules_plan_is_the_best_scored_candidate_above_the_margin(margin):
+    """plan_given builds only the chosen family's plan; it must be the choice that
+    scored_candidates' full list gives."""
+    site = SiteConfig()
+    chooser = _critic_rule(site, _critic(41, {}, seed=3), margin=margin)
+    with torch.no_grad():  # advantages that depend on the state, so the choice varies
+        for layer in chooser.critic.net:
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.normal_(0.0, 1.0)
+                layer.bias.normal_(0.0, 0.1)
+    rng = np.random.default_rng(8)
+    chosen = set()
+    for _ in range(300):
+        life = rng.random(41) ** rng.uniform(0.3, 4.0)
+        life[rng.random(41) < 0.05] = 0.0
+        life[rng.integers(41)] = 0.0  # an entry: the critic is asked
+        scored = chooser.scored_candidates(life)
+        best = max(range(1, len(scored)), key=lambda k: scored[k][1], default=None)
+        expected = scored[0][0]
+        if best is not None and scored[best][1] > margin:
+            expected = scored[best][0]
+        assert chooser(life) == expected.plan
+        chosen.add(expected.name)
+    assert len(chosen) > 2, chosen
 
 
 def test_families_must_match_the_candidates():
