@@ -147,6 +147,13 @@ def _dense_row(x, weight_t, bias, activation, out):  # pragma: no cover - compil
 
 
 @numba.njit(cache=True, nogil=True)
+def _dense_rows(x, weight_t, bias, activation, out):  # pragma: no cover - compiled
+    """:func:`_dense_row` for each row of ``x`` into the same row of ``out``."""
+    for r in range(x.shape[0]):
+        _dense_row(x[r], weight_t, bias, activation, out[r])
+
+
+@numba.njit(cache=True, nogil=True)
 def _plan_first_layer(
     obs, obs_weight_t, bias, act_columns, indices, offsets, activation, out
 ):  # pragma: no cover - compiled
@@ -180,6 +187,7 @@ def warm_up_network_kernels() -> None:
     bias = np.zeros(2, dtype=np.float32)
     out = np.empty(2, dtype=np.float32)
     _dense_row(np.ones(2, dtype=np.float32), weight, bias, 1, out)
+    _dense_rows(np.ones((1, 2), dtype=np.float32), weight, bias, 1, out.reshape(1, 2))
     hidden = np.empty((1, 2), dtype=np.float32)
     _plan_first_layer(
         np.ones(2, dtype=np.float32), weight, np.zeros(2), weight, np.zeros(1, dtype=np.intp),
@@ -267,31 +275,31 @@ class PlanCritic:
     def values(self, observation: np.ndarray, acting: Sequence[Sequence[int]]) -> np.ndarray:
         """Q for each plan, a plan given as its encoding indices (``cutter * n + target`` of
         each acting cutter, each cutter at most once): float32, one per plan. Compiled passes
-        (:func:`_plan_first_layer`, then :func:`_dense_row` per plan and layer)."""
+        (:func:`_plan_first_layer`, then :func:`_dense_rows` per layer)."""
         obs = np.asarray(observation, dtype=np.float32).reshape(-1)
         if obs.shape[0] != self.observation_size:
             raise ValueError(
                 f"observation: expected {self.observation_size} values, got {obs.shape[0]}"
             )
-        offsets = np.zeros(len(acting) + 1, dtype=np.intp)
-        offsets[1:] = np.cumsum([len(indices) for indices in acting])
-        flat = np.fromiter(
-            (k for indices in acting for k in indices), dtype=np.intp, count=int(offsets[-1])
-        )
-        if flat.size and (flat.min() < 0 or flat.max() >= self._act_columns.shape[0]):
-            last_index = self._act_columns.shape[0] - 1
-            raise ValueError(f"acting: an encoding index is outside 0..{last_index}")
+        # A few plans of a few indices each: Python lists are cheaper to build than numpy's.
+        flat: list[int] = []
+        offsets = [0]
+        for indices in acting:
+            flat.extend(indices)
+            offsets.append(len(flat))
+        size = self._act_columns.shape[0]
+        if flat and (min(flat) < 0 or max(flat) >= size):
+            raise ValueError(f"acting: an encoding index is outside 0..{size - 1}")
         hidden = np.empty((len(acting), self._bias.shape[0]), dtype=np.float32)
         activation = _ACTIVATIONS["tanh" if self._tanh else "relu"]
         _plan_first_layer(
-            np.ascontiguousarray(obs), self._obs_weight_t, self._bias, self._act_columns, flat,
-            offsets, activation, hidden,
+            np.ascontiguousarray(obs), self._obs_weight_t, self._bias, self._act_columns,
+            np.array(flat, dtype=np.intp), np.array(offsets, dtype=np.intp), activation, hidden,
         )
         last = len(self._rest) - 1
         for k, (weight_t, bias) in enumerate(self._rest):
             out = np.empty((hidden.shape[0], weight_t.shape[1]), dtype=np.float32)
-            for row in range(hidden.shape[0]):
-                _dense_row(hidden[row], weight_t, bias, activation if k < last else 0, out[row])
+            _dense_rows(hidden, weight_t, bias, activation if k < last else 0, out)
             hidden = out
         return hidden.reshape(-1)
 
