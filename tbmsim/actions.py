@@ -473,4 +473,11 @@ def apply_plan(state: np.ndarray, plan: Plan) -> PlanOutcome:
     for i in (*plan.replace, *(m.source for m in plan.moves), *(m.target for m in plan.moves)):
         if not 0 <= i < n:
             raise PlanError("plan", f"cutter index {i} is outside 0..{n - 1}")
+    replace = plan.replace
+    if not plan.moves and all(a < b for a, b in zip(replace, replace[1:], strict=False)):
+        # Replacements alone (every rule's and candidate's plan): each renewed cutter at 1, as
+        # the rows do it, without building the targets (this runs per plan per request).
+        after = np.array(state, dtype=np.float64)
+        after[list(replace)] = 1.0
+        return PlanOutcome(after, list(replace))
     return apply_targets(state, plan.to_targets(n))

@@ -21,7 +21,7 @@ from tbmsim.actions import Plan, apply_plan, decode
 from tbmsim.checkpoint import Checkpoint, HeldOutEvaluation
 from tbmsim.config import SiteConfig
 from tbmsim.policies import best_rule, load_best_rule
-from tbmsim.reward import bearing_failure, reward
+from tbmsim.reward import bearing_failure, stroke_reward
 
 __all__ = [
     "Advice",
@@ -50,10 +50,15 @@ class ScoredPlan:
 
 
 def safety_warnings(
-    state_after: np.ndarray, blocky_broken: Sequence[int], config: SiteConfig
+    state_after: np.ndarray,
+    blocky_broken: Sequence[int],
+    config: SiteConfig,
+    good: int | None = None,
 ) -> list[str]:
+    """``good``: the cutters with life left after the plan, when the caller has counted them."""
     warnings = []
-    good = int(np.count_nonzero(state_after > 0))
+    if good is None:
+        good = int(np.count_nonzero(state_after > 0))
     if good < config.min_good_cutters:
         warnings.append(
             f"plan leaves {good} good cutters, fewer than t*n = "
@@ -76,14 +81,20 @@ def score_plan(
     outcome = apply_plan(life, plan)
     state = outcome.state
     failed = bearing_failure(state, list(blocky_broken))
-    value = reward(state, outcome.replaced, outcome.moved, failed, config)
+    # Life is never below 0 (the request's lives are checked to be in [0, 1]), so the good
+    # cutters are the non-zero ones: counted once for the reward and the checks.
+    good = int(np.count_nonzero(state))
+    moved = outcome.moved
+    acted = [*outcome.replaced, *moved]
+    span = max(acted) - min(acted) if acted else 0
+    value = stroke_reward(good, outcome.replaced, moved, span, failed, config)
     return ScoredPlan(
         plan=plan,
         state_after=state,
         reward=float(value),
-        good_after=int(np.count_nonzero(state > 0)),
+        good_after=good,
         bearing_failure=failed,
-        warnings=safety_warnings(state, blocky_broken, config),
+        warnings=safety_warnings(state, blocky_broken, config, good),
     )
 
 

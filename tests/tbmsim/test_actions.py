@@ -99,6 +99,23 @@ def test_apply_does_not_mutate_input():
     assert not state.any()
 
 
+def test_a_plan_of_replacements_alone_is_applied_as_its_rows_are():
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        state = rng.random(N)
+        state[rng.random(N) < 0.3] = 0.0
+        replace = tuple(int(i) for i in np.flatnonzero(rng.random(N) < 0.4))
+        # A cutter listed twice is taken as once, as its row takes it.
+        for plan in (Plan(replace), Plan(replace + replace[:1])):
+            out = apply_plan(state, plan)
+            expected = apply_targets(state, plan.to_targets(N))
+            np.testing.assert_array_equal(out.state, expected.state)
+            assert out.state.dtype == np.float64 and out.state is not state
+            assert (out.replaced, out.moved_inward, out.moved_wrong) == (
+                expected.replaced, expected.moved_inward, expected.moved_wrong
+            )
+
+
 def test_encode_decode_round_trip():
     plan = Plan.build(replace=[0, 4], moves=[(3, 1), (2, 0)])
     vector = encode(plan, N)
