@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -310,6 +309,9 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         q_value = None
     scored, base = advice.model_plan, advice.baseline
     model_moves, base_moves = moves_to_json(scored.plan.moves), moves_to_json(base.plan.moves)
+    # The dataclass's own fields (all floats): dataclasses.asdict would deep-copy each, twice
+    # per request.
+    values = None if advice.values is None else dict(vars(advice.values))
     row = {
         "id": new_recommendation_id(),
         "created_at": utc_now(),
@@ -332,7 +334,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
             "warnings": base.warnings,
             "recommended_source": advice.recommended_source,
             # Kept beside the choice they made (a JSON column: no migration).
-            "values": None if advice.values is None else asdict(advice.values),
+            "values": values,
         },
         "warnings": warnings,
         "request": request,
@@ -349,7 +351,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
         do_nothing_reward=advice.do_nothing_reward,
         q_value=q_value,
         recommended_source=advice.recommended_source,
-        values=None if advice.values is None else PlanValues(**asdict(advice.values)),
+        values=None if values is None else PlanValues(**values),
         baseline=Baseline(
             policy=advice.baseline_policy, **_scored_fields(base, base_moves, config)
         ),
