@@ -18,7 +18,8 @@ cost is in the numbers). In the same run it times the bare forward pass of the p
 (``Checkpoint.predict`` under ``torch.inference_mode``), the service's numpy path to the plan
 (``Checkpoint.predict_plan``), the whole advisor without HTTP or the
 database, Stable-Baselines3's ``predict``, an fsync and a bare SQLite commit on the database's
-disk. It checks that every request was stored.
+disk. It checks that every request was stored, and counts the warm-up requests' statuses (a
+refused one would otherwise show only as a row missing).
 
 ``--stand-in`` serves an untrained checkpoint with the ``cpu-td3`` preset's network (latency
 does not depend on the weights) when no trained model is in ``--models-dir``; the JSON says so.
@@ -296,6 +297,7 @@ def main() -> int:
         floor = asyncio.run(run_clients(port, probe, 1))
         rounds: dict[int, list[dict]] = {1: [], 16: []}
         bare_rounds: dict[int, list[dict]] = {1: [], 16: []}
+        warm_statuses: dict[str, int] = {}
         sent = 0
 
         def stream(tag: str, count: int) -> list[dict]:
@@ -323,7 +325,12 @@ def main() -> int:
                 ):
                     bodies = [post_bytes(target, "/recommend", body) for body in requests]
                     warm = [post_bytes(target, "/recommend", body) for body in warm_up]
-                    asyncio.run(run_clients(target, warm, clients))
+                    warmed = asyncio.run(run_clients(target, warm, clients))
+                    if target == port:
+                        # Counted too: a refused warm-up request (a 409 for a stroke stored
+                        # out of order) would otherwise show only as a row missing.
+                        for status, count in warmed["statuses"].items():
+                            warm_statuses[status] = warm_statuses.get(status, 0) + count
                     cpu_before = cpu_seconds(process.pid)
                     scenario = asyncio.run(run_clients(target, bodies, clients))
                     # CPU the server spent per request: what the load on the shared cores
@@ -398,7 +405,12 @@ def main() -> int:
             for s, b in zip(scenarios, bare_scenarios, strict=True)
         },
         "http_floor_get_healthz_1_client": floor,
-        "stored": {"sent": sent, "rows": stored, "all_stored": stored == sent},
+        "stored": {
+            "sent": sent,
+            "rows": stored,
+            "all_stored": stored == sent,
+            "warm_up_statuses": dict(sorted(warm_statuses.items())),
+        },
         "targets": {
             "p50_ms_below": TARGET_P50_MS,
             "requests_per_s_above": TARGET_RPS,
@@ -436,7 +448,8 @@ def main() -> int:
     print(
         f"bare predict p50 {bare['checkpoint_predict']['p50_ms'] * 1000:.0f} us, predict_plan "
         f"{bare['checkpoint_predict_plan']['p50_ms'] * 1000:.0f} us; advisor p50 "
-        f"{bare['advisor_without_http_or_db']['p50_ms'] * 1000:.0f} us; stored {stored}/{sent}"
+        f"{bare['advisor_without_http_or_db']['p50_ms'] * 1000:.0f} us; stored {stored}/{sent} "
+        f"(warm-up statuses {dict(sorted(warm_statuses.items()))})"
     )
     print(f"wrote {args.out}")
     return 0
