@@ -23,11 +23,11 @@ RUN pip install .
 
 COPY models models
 
-# numba caches the compiled plan kernels here; filled once at build so a start loads them.
+# numba caches the compiled kernels here; filled once at build so a start loads them.
 ENV NUMBA_CACHE_DIR=/srv/numba-cache
 RUN useradd --system --uid 10001 --home-dir /srv tbm \
     && mkdir -p /srv/data /srv/numba-cache \
-    && python -c "from tbmsim.actions import warm_up_kernels; warm_up_kernels()" \
+    && python -c "from app.services.kernels import warm_up; warm_up()" \
     && chown -R tbm /srv/data /srv/numba-cache
 USER tbm
 

@@ -26,10 +26,8 @@ from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
 from app.services.advisor import Advisor
-from app.services.planner import warm_up_planner
+from app.services.kernels import warm_up as warm_up_kernels
 from app.services.registry import FleetError, ModelRegistry
-from tbmsim.actions import warm_up_kernels
-from tbmsim.checkpoint.networks import warm_up_network_kernels
 
 log = logging.getLogger("app")
 STATIC_DIR = Path(__file__).resolve().parent / "static"
@@ -76,10 +74,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         log.error("%s", err)
         database.dispose()
         raise
-    # The plan kernels compile or load on first use: pay it here, not in the first request.
+    # The kernels compile or load on first use: pay it here, not in the first request.
     warm_up_kernels()
-    warm_up_network_kernels()  # the critic's values of plans
-    warm_up_planner()  # the rollout kernel of POST /recommend's planner option
     try:
         advisor = Advisor(settings.rule_settings)
     except ValueError as err:

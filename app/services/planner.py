@@ -88,7 +88,11 @@ def warm_up_planner() -> None:
     rule = UrgencyRule(wear=tuple([1e-3] * n))
     life = np.ones(n)
     life[0] = 0.0
-    RolloutPlanner(rule, config, futures=2, horizon=2).decide(life)
+    # A worn cutter beside the broken one: the rule renews both, and renewing the broken one
+    # alone is a second candidate, so that the rollouts (and their kernel) run.
+    life[1] = 0.01
+    decision = RolloutPlanner(rule, config, futures=2, horizon=2).decide(life)
+    assert decision is not None and len(decision.candidates) > 1
 
 
 def planned_advice(

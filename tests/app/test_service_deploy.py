@@ -213,7 +213,33 @@ def test_dockerfile_build_time_python_runs(tmp_path):
     for code in snippets:
         subprocess.run([sys.executable, "-c", code], check=True, env=env, cwd=ROOT)
     assert any(cache.rglob("*.nbi")), "nothing was cached where NUMBA_CACHE_DIR points"
+    # Every kernel a request can run is in it, so that a container's first requests load them
+    # instead of compiling (seconds each).
+    cached = {path.name.split("-")[0] for path in cache.rglob("*.nbi")}
+    assert _request_kernels() <= cached, sorted(_request_kernels() - cached)
     # ... and the service's user must be able to read (and extend) that cache.
     cache_dir = re.search(r"^ENV NUMBA_CACHE_DIR=(\S+)$", DOCKERFILE, re.M).group(1)
     chown = re.search(r"chown -R tbm ([^\n]+)", DOCKERFILE).group(1).split()
     assert cache_dir in chown
+
+
+def _request_kernels() -> set[str]:
+    """``module.function`` of each cached numba kernel in the modules behind POST /recommend
+    (inlined ones are compiled into their callers, not cached on their own)."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    names = set()
+    for module_name in (
+        "tbmsim.actions", "tbmsim.candidates", "tbmsim.rollout", "tbmsim.checkpoint.networks"
+    ):
+        module = importlib.import_module(module_name)
+        for name, value in vars(module).items():
+            if (
+                isinstance(value, CPUDispatcher)
+                and value.__module__ == module_name
+                and value.targetoptions.get("inline") != "always"
+            ):
+                names.add(f"{module_name.rsplit('.', 1)[-1]}.{name}")
+    return names
