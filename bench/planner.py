@@ -73,6 +73,7 @@ from tbmsim.evaluation import (  # noqa: E402
     run_episode,
 )
 from tbmsim.planner import (  # noqa: E402
+    DEFAULT_CRITIC_ENTRIES,
     DEFAULT_FUTURES,
     DEFAULT_GROUND,
     DEFAULT_HORIZON,
@@ -103,6 +104,14 @@ def _baseline(checkpoint: Checkpoint):
 _WORKER: dict = {}
 
 
+def _with_critic(settings: dict, checkpoint: Checkpoint) -> dict:
+    """The planner's settings with the model's candidate critic to continue its rollouts with,
+    where they ask for one (``critic_entries``)."""
+    if not settings.get("critic_entries"):
+        return settings
+    return {**settings, "critic": checkpoint.feature_critic}
+
+
 def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
     import torch
 
@@ -112,7 +121,7 @@ def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
     _WORKER.update(
         checkpoint=checkpoint,
         rule=rule,
-        planner=RolloutPlanner(rule, checkpoint.site_config, **settings),
+        planner=RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint)),
         env=CutterChangingEnv(config=checkpoint.site_config),
         offer_model=offer_model,
     )
@@ -167,6 +176,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "margin_se": args.margin_se,
     }
     settings["ground"] = bool(args.ground)
+    if args.critic_entries:
+        settings["critic_entries"] = args.critic_entries
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -175,7 +186,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
     seeds = list(range(base + args.offset, base + args.offset + args.episodes))
     checkpoint = load_checkpoint(_model_folder(args.model))
     rule = _baseline(checkpoint)
-    planner = RolloutPlanner(rule, checkpoint.site_config, **settings)
+    planner = RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint))
     start = time.perf_counter()
     context = multiprocessing.get_context("spawn")
     with context.Pool(
@@ -1043,6 +1054,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the model's own plan is one more candidate at entries")
     c.add_argument("--ground", action=argparse.BooleanOptionalAction, default=DEFAULT_GROUND,
                    help="futures start in the ground the last stroke's wear shows")
+    c.add_argument("--critic-entries", type=int, default=DEFAULT_CRITIC_ENTRIES,
+                   help="rollout entries after the first stroke decided by the model's "
+                        "candidate critic instead of the rule (0: the rule's alone)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
     c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
     c.add_argument("--life-levels", type=_floats, default=None, help="e.g. 0.5")

@@ -44,6 +44,7 @@ from tbmsim.candidates import Candidate, candidate_plans
 from tbmsim.config import SiteConfig
 from tbmsim.policies import UrgencyRule
 from tbmsim.rollout import (
+    critic_continuation,
     futures_rng,
     last_rotations,
     sample_futures,
@@ -51,6 +52,7 @@ from tbmsim.rollout import (
 )
 
 __all__ = [
+    "DEFAULT_CRITIC_ENTRIES",
     "DEFAULT_FUTURES",
     "DEFAULT_GROUND",
     "DEFAULT_HORIZON",
@@ -72,6 +74,10 @@ DEFAULT_MARGIN_SE = 2.0
 # start in the ground the last stroke's wear shows gain +0.05 per episode over fresh ones on 80
 # validation seeds; the other changes tried there gained nothing beyond noise.
 DEFAULT_GROUND = True
+# Issue 19: the rollouts continue with the plain rule (0 entries decided by the model's
+# candidate critic); docs/results.md, "The settings tried on validation seeds", has the
+# critic-continued variants tried.
+DEFAULT_CRITIC_ENTRIES = 0
 
 
 @dataclass(frozen=True)
@@ -119,7 +125,13 @@ class RolloutPlanner:
         life_levels: Sequence[float] = (0.5,),
         fills: Sequence[tuple[float, float]] = (),
         ground: bool = DEFAULT_GROUND,
+        critic=None,
+        critic_entries: int = DEFAULT_CRITIC_ENTRIES,
     ) -> None:
+        """``critic``: a :class:`tbmsim.candidates.CriticRule` over this very rule (a
+        checkpoint's ``feature_critic``); with ``critic_entries`` > 0 the rollouts continue
+        with it instead of the plain rule at their first ``critic_entries`` entries after the
+        candidate's stroke (:func:`tbmsim.rollout.urgency_rollout_returns`)."""
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
                 f"the rollout planner continues with the urgency rule; got {type(rule).__name__}"
@@ -145,6 +157,18 @@ class RolloutPlanner:
         self.life_levels = tuple(float(v) for v in life_levels)
         self.fills = tuple((float(h), float(f)) for h, f in fills)
         self.ground = bool(ground)
+        self.critic_entries = int(critic_entries)
+        if self.critic_entries < 0:
+            raise ValueError("critic_entries must be at least 0")
+        self.critic = None
+        self._continuation = None
+        if self.critic_entries:
+            if critic is None:
+                raise ValueError("critic_entries needs a critic to continue with")
+            if getattr(critic, "rule", None) != rule:
+                raise ValueError("the critic must choose over the planner's own rule")
+            self.critic = critic
+            self._continuation = critic_continuation(critic, config)
         self.wear = wear
         self._params = {
             "horizon": float(rule.horizon),
@@ -174,6 +198,7 @@ class RolloutPlanner:
             "life_levels": list(self.life_levels),
             "fills": [list(pair) for pair in self.fills],
             "ground": self.ground,
+            "critic_entries": self.critic_entries,
         }
 
     def decide(
@@ -221,7 +246,15 @@ class RolloutPlanner:
             self.config, futures_rng(self.seed, life), self.futures, self.horizon, rotations
         )
         returns = urgency_rollout_returns(
-            life, masks, futures, self._params, self.wear, self.config, self.terminal_price
+            life,
+            masks,
+            futures,
+            self._params,
+            self.wear,
+            self.config,
+            self.terminal_price,
+            self._continuation,
+            self.critic_entries,
         )
         advantage = returns - returns[0]
         mean = advantage.mean(axis=1)

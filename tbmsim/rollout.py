@@ -32,11 +32,13 @@ from tbmsim.geology import (
 )
 
 __all__ = [
+    "CriticContinuation",
     "Futures",
     "futures_rng",
     "ground_positions",
     "last_rotations",
     "sample_futures",
+    "critic_continuation",
     "urgency_rollout_returns",
 ]
 
@@ -183,6 +185,68 @@ def sample_futures(
     return Futures(rotations, broken)
 
 
+@dataclass(frozen=True)
+class CriticContinuation:
+    """A :class:`tbmsim.candidates.CriticRule` as arrays the compiled rollout can run: at a
+    rollout's entries after the first stroke it lists the critic's candidate families (the
+    rule's plan first, then each family's distinct plan), asks the critic's network for each
+    family's predicted advantage and takes the best one above ``margin``, else the rule's plan:
+    the critic's own policy, in float64.
+
+    ``features``: the critic's input blocks in order (0 cutter life, 1 the rule's plan, 2 strokes
+    left at mean wear over ``strokes_left_scale``, clipped to 0..1, 3 cutter at 0); ``layers``:
+    (weight, bias) of its linear layers, ReLU between them."""
+
+    features: np.ndarray  # int64 codes
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    wear: np.ndarray
+    horizons: np.ndarray
+    span_horizons: np.ndarray
+    life_levels: np.ndarray
+    margin: float
+    strokes_left_scale: float
+
+
+_FEATURE_CODES = {"cutter_life": 0, "rule_plan": 1, "strokes_left": 2, "cutter_broken": 3}
+
+
+def critic_continuation(critic_rule, config: SiteConfig) -> CriticContinuation:
+    """The arrays of a :class:`tbmsim.candidates.CriticRule` (a checkpoint's ``feature_critic``)
+    for :func:`urgency_rollout_returns`' ``continuation``. Its rule must be the rollout's own
+    urgency rule (the caller checks); a ValueError for inputs or a network it cannot run."""
+    from torch import nn
+
+    from tbmsim.checkpoint.features import STROKES_LEFT_SCALE
+
+    unknown = [f for f in critic_rule.input_features if f not in _FEATURE_CODES]
+    if unknown:
+        raise ValueError(f"the compiled continuation cannot build the critic inputs {unknown}")
+    layers = [m for m in critic_rule.critic.net if isinstance(m, nn.Linear)]
+    if len(layers) != 3:
+        raise ValueError("the compiled continuation runs a critic of three linear layers")
+    n = config.n_cutters
+    if layers[0].in_features != n * len(critic_rule.input_features):
+        raise ValueError("the critic's inputs do not fit the site")
+    if layers[-1].out_features != len(critic_rule.families):
+        raise ValueError("the critic's outputs do not fit its families")
+
+    def f64(t) -> np.ndarray:
+        return np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)
+
+    return CriticContinuation(
+        np.array([_FEATURE_CODES[f] for f in critic_rule.input_features], dtype=np.int64),
+        tuple(f64(m.weight) for m in layers),
+        tuple(f64(m.bias) for m in layers),
+        np.asarray(critic_rule.wear, dtype=np.float64),
+        np.asarray(critic_rule.horizons, dtype=np.float64),
+        np.asarray(critic_rule.span_horizons, dtype=np.float64),
+        np.asarray(critic_rule.life_levels, dtype=np.float64),
+        float(critic_rule.margin),
+        float(STROKES_LEFT_SCALE),
+    )
+
+
 def futures_rng(seed: int, life: np.ndarray) -> np.random.Generator:
     """A generator seeded by ``seed`` and the state itself: the same state always gets the same
     futures, so labels of a state agree however the episodes are split or revisited."""
@@ -225,6 +289,96 @@ def _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask):  # prag
                 mask[i] = keep
 
 
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _critic_mask(  # pragma: no cover - compiled; checked against CriticRule's own rollout
+    state, mask, codes, w1, b1, w2, b2, w3, b3, c_wear, horizons, span_horizons, levels,
+    margin, scale, families, inputs, hidden1, hidden2,
+):
+    """The critic's plan for an entry state whose rule plan is in ``mask``, into ``mask``
+    (``tbmsim.candidates.CriticRule.plan_given``); ``families``, ``inputs``, ``hidden*``:
+    scratch arrays."""
+    n = state.shape[0]
+    nh, ns, nl = horizons.shape[0], span_horizons.shape[0], levels.shape[0]
+    lo, hi = n, -1
+    for i in range(n):
+        if state[i] <= 0.0:
+            if i < lo:
+                lo = i
+            hi = i
+    # The families' masks, in candidate_plans' order: broken, fails<h, span fails<h, life<l.
+    f = 0
+    for i in range(n):
+        families[f, i] = state[i] <= 0.0
+    for h in range(nh):
+        f += 1
+        for i in range(n):
+            families[f, i] = state[i] <= 0.0 or state[i] / c_wear[i] < horizons[h]
+    for h in range(ns):
+        f += 1
+        for i in range(n):
+            families[f, i] = state[i] <= 0.0 or (
+                lo <= i <= hi and state[i] / c_wear[i] < span_horizons[h]
+            )
+    for h in range(nl):
+        f += 1
+        for i in range(n):
+            families[f, i] = state[i] <= 0.0 or state[i] < levels[h]
+    count = f + 1
+    # The critic's inputs, then its three layers (ReLU between).
+    for b in range(codes.shape[0]):
+        code = codes[b]
+        for i in range(n):
+            if code == 0:
+                x = state[i]
+            elif code == 1:
+                x = 1.0 if mask[i] else 0.0
+            elif code == 2:
+                x = state[i] / c_wear[i] / scale
+                x = 0.0 if x < 0.0 else (1.0 if x > 1.0 else x)
+            else:
+                x = 1.0 if state[i] <= 0.0 else 0.0
+            inputs[b * n + i] = x
+    for j in range(w1.shape[0]):
+        acc = b1[j]
+        for i in range(w1.shape[1]):
+            acc += w1[j, i] * inputs[i]
+        hidden1[j] = acc if acc > 0.0 else 0.0
+    for j in range(w2.shape[0]):
+        acc = b2[j]
+        for i in range(w2.shape[1]):
+            acc += w2[j, i] * hidden1[i]
+        hidden2[j] = acc if acc > 0.0 else 0.0
+    best, best_value = -1, -np.inf
+    for f in range(count):
+        # A family whose plan equals the rule's or an earlier family's is no candidate.
+        distinct = False
+        for i in range(n):
+            if families[f, i] != mask[i]:
+                distinct = True
+                break
+        if not distinct:
+            continue
+        for g in range(f):
+            same = True
+            for i in range(n):
+                if families[f, i] != families[g, i]:
+                    same = False
+                    break
+            if same:
+                distinct = False
+                break
+        if not distinct:
+            continue
+        value = b3[f]
+        for i in range(w3.shape[1]):
+            value += w3[f, i] * hidden2[i]
+        if value > best_value:
+            best, best_value = f, value
+    if best >= 0 and best_value > margin:
+        for i in range(n):
+            mask[i] = families[best, i]
+
+
 @numba.njit(cache=True, nogil=True)
 def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python rollout
     life,
@@ -246,16 +400,37 @@ def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python 
     bearing_penalty,
     paper_check,
     terminal_price,
+    critic_entries,
+    codes,
+    w1,
+    b1,
+    w2,
+    b2,
+    w3,
+    b3,
+    c_wear,
+    horizons,
+    span_horizons,
+    levels,
+    margin,
+    scale,
 ):
     n_candidates, n = first_masks.shape
     count, strokes = rotations.shape
     totals = np.zeros((n_candidates, count))
     state = np.empty(n)
     mask = np.empty(n, dtype=np.bool_)
+    families = np.empty(
+        (1 + horizons.shape[0] + span_horizons.shape[0] + levels.shape[0], n), dtype=np.bool_
+    )
+    inputs = np.empty(w1.shape[1])
+    hidden1 = np.empty(w1.shape[0])
+    hidden2 = np.empty(w2.shape[0])
     for c in range(n_candidates):
         for k in range(count):
             state[:] = life
             total = 0.0
+            entries = 0
             for s in range(strokes):
                 total += 1.0
                 acting = s == 0
@@ -269,6 +444,13 @@ def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python 
                         mask[:] = first_masks[c]
                     else:
                         _urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask)
+                        if entries < critic_entries:
+                            _critic_mask(
+                                state, mask, codes, w1, b1, w2, b2, w3, b3, c_wear, horizons,
+                                span_horizons, levels, margin, scale, families, inputs,
+                                hidden1, hidden2,
+                            )
+                        entries += 1
                     c_rw = 0.0
                     lo, hi = n, -1
                     for i in range(n):
@@ -323,6 +505,8 @@ def urgency_rollout_returns(
     mean_wear: np.ndarray,
     config: SiteConfig,
     terminal_price: float = 0.0,
+    continuation: CriticContinuation | None = None,
+    critic_entries: int = 0,
 ) -> np.ndarray:
     """Return of replacing the cutters of each ``first_masks`` row now, then following the
     urgency rule (``rule_params``: its horizon, urgency and span_bonus; ``mean_wear``: its
@@ -333,11 +517,22 @@ def urgency_rollout_returns(
     after the last stroke at that many times each cutter's replacement penalty
     (alpha * w_i / C_w): without it a plan that renews more looks worse than it is, since the
     rollout sees the cost of renewing but not all the life it bought.
+
+    ``continuation`` (:func:`critic_continuation`) with ``critic_entries`` > 0: the first
+    ``critic_entries`` entries of each future after stroke 0 take the critic's plan over the
+    rule's (the critic's own policy, a better base policy than the rule), later ones the rule's.
     """
     masks = np.ascontiguousarray(np.atleast_2d(np.asarray(first_masks, dtype=np.bool_)))
     n = config.n_cutters
     if masks.shape[1] != n or np.asarray(life).shape != (n,):
         raise ValueError(f"life and plans must be for {n} cutters")
+    if critic_entries < 0:
+        raise ValueError("critic_entries must be at least 0")
+    if critic_entries and continuation is None:
+        raise ValueError("critic_entries needs a continuation")
+    if continuation is None or not critic_entries:
+        continuation = _NO_CRITIC
+    c = continuation
     return _rollout_kernel(
         np.asarray(life, dtype=np.float64),
         masks,
@@ -358,4 +553,27 @@ def urgency_rollout_returns(
         float(config.bearing_failure_penalty),
         config.bearing_check_mode == "paper",
         float(terminal_price),
+        int(critic_entries),
+        c.features,
+        *(a for pair in zip(c.weights, c.biases, strict=True) for a in pair),
+        c.wear if c.wear.shape == (n,) else np.ones(n),
+        c.horizons,
+        c.span_horizons,
+        c.life_levels,
+        float(c.margin),
+        float(c.strokes_left_scale),
     )
+
+
+# What the kernel is given when no critic continues (never read: ``critic_entries`` is 0).
+_NO_CRITIC = CriticContinuation(
+    np.zeros(0, dtype=np.int64),
+    (np.zeros((1, 0)), np.zeros((1, 1)), np.zeros((1, 1))),
+    (np.zeros(1), np.zeros(1), np.zeros(1)),
+    np.zeros(0),
+    np.zeros(0),
+    np.zeros(0),
+    np.zeros(0),
+    0.0,
+    1.0,
+)
