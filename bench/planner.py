@@ -640,6 +640,16 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
     return out
 
 
+def _continuation_words(p: dict, before: str = "") -> str:
+    """How a planner's rollouts continue after the candidate's stroke, where not with the plain
+    rule alone ("" then)."""
+    entries = int(p.get("critic_entries", 0))
+    if not entries:
+        return ""
+    where = "every entry" if entries >= p["horizon"] else f"the first {entries} entries"
+    return f"{before}the model's critic at {where}"
+
+
 def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> str:
     lines = [
         f"<!-- begin {SECTION}-causal -->",
@@ -689,7 +699,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         d = e["decision_seconds"]
         label = (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
                  f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
-                 f"{'on' if p.get('ground') else 'off'}")
+                 f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}")
         lines.append(
             f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
             f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
@@ -769,24 +779,33 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "Each row one `python bench/planner.py compare --seeds validation ...` run (its command "
         "in its JSON; runs made before `ground` became the default had it off, and their "
         "column says so), 40 validation seeds each, paired per seed with the row of the same "
-        "seeds without ground and with the old defaults (`base`). Chosen: the old defaults "
-        "with ground on; the held-out seeds were run once, with it.",
+        "seeds without ground and with the old defaults (`base`), and with the row of the "
+        "same seeds with ground and the other defaults (`ground`, the planner's default since "
+        "issue 19, item 3). Chosen first: the old defaults with ground on; the held-out seeds "
+        "were run once, with it.",
         "",
         "| file | seeds | ground | candidates | K | H | terminal price | margin [se] | model's "
-        "plan offered | planner - best rule | - base (95% CI) | decision p99 [ms] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "plan offered | rollout continuation | planner - best rule | - base (95% CI) | - ground "
+        "(95% CI) | decision p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
     held_out_at = report["policies"][-1]["compare_created_at"]
     bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
+    # The ground planner with the other settings at their defaults: the current default's row.
+    grounds = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_ground")}
+
+    def paired_with(r: dict, other: dict | None) -> str:
+        if other is None or other is r:
+            return "-"
+        b = {x["seed"]: x["planner"]["reward"] for x in other["per_seed"]}
+        return _ci(paired_interval(np.array(
+            [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
+
     for path, r in reports:
         p = r["planner"]
-        base = bases.get(tuple(r["seeds"]))
-        versus = "-"
-        if base is not None and base is not r:
-            b = {x["seed"]: x["planner"]["reward"] for x in base["per_seed"]}
-            versus = _ci(paired_interval(np.array(
-                [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
+        versus = paired_with(r, bases.get(tuple(r["seeds"])))
+        versus_ground = paired_with(r, grounds.get(tuple(r["seeds"])))
         rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
             p.get("fills", []))
         late = " (run after the held-out one: not used to choose)" if (
@@ -796,7 +815,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             f"{'on' if p.get('ground') else 'off'} | {'rich' if rich > 7 else 'default'} "
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
-            f"{_ci(r['planner_minus_rule'])} | {versus} | "
+            f"{_continuation_words(p) or 'the rule'} | "
+            f"{_ci(r['planner_minus_rule'])} | {versus} | {versus_ground} | "
             f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
         )
     lines += [
