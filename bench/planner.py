@@ -640,6 +640,27 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
     return out
 
 
+def _planner_label(p: dict) -> str:
+    return (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
+            f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
+            f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}")
+
+
+def _default_policy(policies: list[dict]) -> dict:
+    """The held-out row whose planner has ``tbmsim.planner``'s default settings (the one the
+    service serves); the last row where none has."""
+    for e in policies:
+        p = e["planner"]
+        if (p["futures"], p["horizon"], p["terminal_price"], p["margin_se"],
+                bool(p.get("ground")), int(p.get("critic_entries", 0))) == (
+                DEFAULT_FUTURES, DEFAULT_HORIZON, DEFAULT_TERMINAL_PRICE, DEFAULT_MARGIN_SE,
+                DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and (
+                p["horizons"], p["span_horizons"], p["life_levels"], p.get("fills", [])
+        ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []):
+            return e
+    return policies[-1]
+
+
 def _continuation_words(p: dict, before: str = "") -> str:
     """How a planner's rollouts continue after the candidate's stroke, where not with the plain
     rule alone ("" then)."""
@@ -697,9 +718,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         f = e["planner_gap_fraction"]
         p = e["planner"]
         d = e["decision_seconds"]
-        label = (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
-                 f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
-                 f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}")
+        label = _planner_label(p)
         lines.append(
             f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
             f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
@@ -728,7 +747,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "inside the evaluation (2 worker processes at nice 19 on the 2 shared cores, beside "
         "other work: their tail is the machine's load more than the planner's).",
     ]
-    last = report["policies"][-1]["planner_gap_fraction"]
+    default = _default_policy(report["policies"])
+    last = default["planner_gap_fraction"]
     verdict = (
         "reaches a quarter, and its interval's lower end does too"
         if last["bootstrap_low"] >= 0.25
@@ -740,8 +760,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     )
     lines += [
         "",
-        f"The last planner row is the planner's default: on these "
-        f"{report['oracle_episodes']} seeds it {verdict}. What it changes: the futures "
+        f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
+        f"these {report['oracle_episodes']} seeds it {verdict}. What ground changes: the futures "
         "of the old planner started in unknown ground (fresh walks), which is what the oracle "
         "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
         "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
@@ -790,7 +810,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
-    held_out_at = report["policies"][-1]["compare_created_at"]
+    held_out_at = default["compare_created_at"]
     bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
     # The ground planner with the other settings at their defaults: the current default's row.
     grounds = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_ground")}
@@ -808,7 +828,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         versus_ground = paired_with(r, grounds.get(tuple(r["seeds"])))
         rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
             p.get("fills", []))
-        late = " (run after the held-out one: not used to choose)" if (
+        late = " (run after the default's held-out run: not used to choose it)" if (
             r["created_at"] > held_out_at) else ""
         lines.append(
             f"| `{path.name}`{late} | {r['seeds'][0]}..{r['seeds'][1]} | "
