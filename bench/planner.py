@@ -744,8 +744,9 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         f"[{m['bootstrap_low']:.1%}, {m['bootstrap_high']:.1%}] of it; the oracle is "
         f"+{m['gap_mean']:.3f} per episode over the rule on these "
         f"{report['oracle_episodes']} seeds. Decision times are "
-        "inside the evaluation (2 worker processes at nice 19 on the 2 shared cores, beside "
-        "other work: their tail is the machine's load more than the planner's).",
+        "inside the evaluation (the worker processes each run's command names, at nice 19 on "
+        "the 2 shared cores beside other work: their tail is the machine's load more than the "
+        "planner's).",
     ]
     default = _default_policy(report["policies"])
     last = default["planner_gap_fraction"]
@@ -776,11 +777,15 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "What is left: most of the gap. On validation seeds richer candidate sets (23 "
         "families, filled spans among them), a margin of 1 se, terminal price 3, H = 200, "
         "K = 1024 and the model's own plan as a candidate moved the gain by less than their "
-        "noise (table below): the candidates and the estimates are not what limits it; the "
-        "rollouts' continuation (the rule after the first stroke, one step of policy "
-        "iteration) and the one-stroke reading of the ground (the UCS stays uncertain; the "
-        "service stores one previous stroke) are the next levers. Distilling the planner into "
-        "the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
+        "noise (table below): the candidates and the estimates are not what limits it. A "
+        "better continuation of the rollouts than the rule after the first stroke, the "
+        "model's candidate critic at the first 8 entries (a better base policy: +0.10 over the "
+        "rule alone on validation seeds), gained +0.027 [+0.006, +0.048] over the default on "
+        "80 validation seeds and nothing on the held-out ones (its row above; the section "
+        "\"A better rollout continuation\" below). Left: the one-stroke reading of the ground "
+        "(the UCS stays uncertain; the service stores one previous stroke), and "
+        "continuations that plan rather than follow a fixed policy. Distilling the planner "
+        "into the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]
