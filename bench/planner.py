@@ -667,7 +667,8 @@ def _continuation_words(p: dict, before: str = "") -> str:
     entries = int(p.get("critic_entries", 0))
     if not entries:
         return ""
-    where = "every entry" if entries >= p["horizon"] else f"the first {entries} entries"
+    where = ("every entry" if entries >= p["horizon"] else "the next entry" if entries == 1
+             else f"the first {entries} entries")
     return f"{before}the model's critic at {where}"
 
 

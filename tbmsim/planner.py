@@ -29,6 +29,12 @@ ground drifts slowly (a walk step is 5% of its range), so it tells how likely bl
 and how fast the wear are in the next strokes: what a planner with foresight exploits, read
 from the past alone. Without a previous state (a first request, or every cutter renewed) the
 futures start anew as before.
+
+With a ``critic`` (a checkpoint's candidate critic over the same rule) and ``critic_entries``
+> 0 the rollouts continue with the critic's own policy instead of the rule at their first
+``critic_entries`` entries after the candidate's stroke
+(:func:`tbmsim.rollout.critic_continuation`): a better base policy. Tried for issue 19, not
+the default (docs/results.md).
 """
 
 from __future__ import annotations
@@ -74,9 +80,10 @@ DEFAULT_MARGIN_SE = 2.0
 # start in the ground the last stroke's wear shows gain +0.05 per episode over fresh ones on 80
 # validation seeds; the other changes tried there gained nothing beyond noise.
 DEFAULT_GROUND = True
-# Issue 19: the rollouts continue with the plain rule (0 entries decided by the model's
-# candidate critic); docs/results.md, "The settings tried on validation seeds", has the
-# critic-continued variants tried.
+# Issue 19 (docs/results.md, "A better rollout continuation: the model's candidate critic"):
+# the rollouts continue with the plain rule (0 entries decided by the model's candidate
+# critic). The critic at their first 8 entries gained +0.027 per episode on 80 validation
+# seeds and nothing on the held-out ones (25.2% of the oracle's gap against 25.4%).
 DEFAULT_CRITIC_ENTRIES = 0
 
 

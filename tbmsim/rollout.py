@@ -11,6 +11,10 @@ second per entry state on a 62-cutter head with fast-wearing cutters, where the 
 nearly every stroke of some future; the kernel gives the same returns (a test compares them on
 the same futures) in milliseconds, which is what lets the trainer label candidate plans on any
 site within its time budget.
+
+:func:`critic_continuation` turns a checkpoint's candidate critic (``CriticRule``) into arrays
+the same kernel runs: with it, a rollout's first entries after the candidate's stroke take the
+critic's plan over the rule's (its network evaluated in the loop, in float64).
 """
 
 from __future__ import annotations
