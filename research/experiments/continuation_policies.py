@@ -83,10 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         "--out", type=Path, default=ROOT / "research/results/continuation_policies.json"
     )
     args = parser.parse_args(argv)
-    from app.services.advisor import Advisor
-
     checkpoint = load_checkpoint(ROOT / "models" / args.model)
-    rule = Advisor().baseline_for(checkpoint)
+    # The rule the service compares the model with (its manifest's tuned site rules).
+    rule = checkpoint.baseline_rule
+    if rule is None or checkpoint.feature_critic is None:
+        raise SystemExit(f"{args.model}: needs tuned site rules and a candidate critic")
     config = checkpoint.site_config
     variants = {
         "rule, wear read from the last stroke": RuleVariant(rule, config, ground=True),
