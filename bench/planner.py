@@ -73,6 +73,7 @@ from tbmsim.evaluation import (  # noqa: E402
     run_episode,
 )
 from tbmsim.planner import (  # noqa: E402
+    DEFAULT_CRITIC_ENTRIES,
     DEFAULT_FUTURES,
     DEFAULT_GROUND,
     DEFAULT_HORIZON,
@@ -103,6 +104,14 @@ def _baseline(checkpoint: Checkpoint):
 _WORKER: dict = {}
 
 
+def _with_critic(settings: dict, checkpoint: Checkpoint) -> dict:
+    """The planner's settings with the model's candidate critic to continue its rollouts with,
+    where they ask for one (``critic_entries``)."""
+    if not settings.get("critic_entries"):
+        return settings
+    return {**settings, "critic": checkpoint.feature_critic}
+
+
 def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
     import torch
 
@@ -112,7 +121,7 @@ def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
     _WORKER.update(
         checkpoint=checkpoint,
         rule=rule,
-        planner=RolloutPlanner(rule, checkpoint.site_config, **settings),
+        planner=RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint)),
         env=CutterChangingEnv(config=checkpoint.site_config),
         offer_model=offer_model,
     )
@@ -167,6 +176,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "margin_se": args.margin_se,
     }
     settings["ground"] = bool(args.ground)
+    if args.critic_entries:
+        settings["critic_entries"] = args.critic_entries
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -175,7 +186,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
     seeds = list(range(base + args.offset, base + args.offset + args.episodes))
     checkpoint = load_checkpoint(_model_folder(args.model))
     rule = _baseline(checkpoint)
-    planner = RolloutPlanner(rule, checkpoint.site_config, **settings)
+    planner = RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint))
     start = time.perf_counter()
     context = multiprocessing.get_context("spawn")
     with context.Pool(
@@ -629,6 +640,38 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
     return out
 
 
+def _planner_label(p: dict) -> str:
+    return (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
+            f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
+            f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}")
+
+
+def _default_policy(policies: list[dict]) -> dict:
+    """The held-out row whose planner has ``tbmsim.planner``'s default settings (the one the
+    service serves); the last row where none has."""
+    for e in policies:
+        p = e["planner"]
+        if (p["futures"], p["horizon"], p["terminal_price"], p["margin_se"],
+                bool(p.get("ground")), int(p.get("critic_entries", 0))) == (
+                DEFAULT_FUTURES, DEFAULT_HORIZON, DEFAULT_TERMINAL_PRICE, DEFAULT_MARGIN_SE,
+                DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and (
+                p["horizons"], p["span_horizons"], p["life_levels"], p.get("fills", [])
+        ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []):
+            return e
+    return policies[-1]
+
+
+def _continuation_words(p: dict, before: str = "") -> str:
+    """How a planner's rollouts continue after the candidate's stroke, where not with the plain
+    rule alone ("" then)."""
+    entries = int(p.get("critic_entries", 0))
+    if not entries:
+        return ""
+    where = ("every entry" if entries >= p["horizon"] else "the next entry" if entries == 1
+             else f"the first {entries} entries")
+    return f"{before}the model's critic at {where}"
+
+
 def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> str:
     lines = [
         f"<!-- begin {SECTION}-causal -->",
@@ -676,9 +719,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         f = e["planner_gap_fraction"]
         p = e["planner"]
         d = e["decision_seconds"]
-        label = (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
-                 f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
-                 f"{'on' if p.get('ground') else 'off'}")
+        label = _planner_label(p)
         lines.append(
             f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
             f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
@@ -704,10 +745,12 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         f"[{m['bootstrap_low']:.1%}, {m['bootstrap_high']:.1%}] of it; the oracle is "
         f"+{m['gap_mean']:.3f} per episode over the rule on these "
         f"{report['oracle_episodes']} seeds. Decision times are "
-        "inside the evaluation (2 worker processes at nice 19 on the 2 shared cores, beside "
-        "other work: their tail is the machine's load more than the planner's).",
+        "inside the evaluation (the worker processes each run's command names, at nice 19 on "
+        "the 2 shared cores beside other work: their tail is the machine's load more than the "
+        "planner's).",
     ]
-    last = report["policies"][-1]["planner_gap_fraction"]
+    default = _default_policy(report["policies"])
+    last = default["planner_gap_fraction"]
     verdict = (
         "reaches a quarter, and its interval's lower end does too"
         if last["bootstrap_low"] >= 0.25
@@ -719,8 +762,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     )
     lines += [
         "",
-        f"The last planner row is the planner's default: on these "
-        f"{report['oracle_episodes']} seeds it {verdict}. What it changes: the futures "
+        f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
+        f"these {report['oracle_episodes']} seeds it {verdict}. What ground changes: the futures "
         "of the old planner started in unknown ground (fresh walks), which is what the oracle "
         "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
         "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
@@ -735,11 +778,15 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "What is left: most of the gap. On validation seeds richer candidate sets (23 "
         "families, filled spans among them), a margin of 1 se, terminal price 3, H = 200, "
         "K = 1024 and the model's own plan as a candidate moved the gain by less than their "
-        "noise (table below): the candidates and the estimates are not what limits it; the "
-        "rollouts' continuation (the rule after the first stroke, one step of policy "
-        "iteration) and the one-stroke reading of the ground (the UCS stays uncertain; the "
-        "service stores one previous stroke) are the next levers. Distilling the planner into "
-        "the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
+        "noise (table below): the candidates and the estimates are not what limits it. A "
+        "better continuation of the rollouts than the rule after the first stroke, the "
+        "model's candidate critic at the first 8 entries (a better base policy: +0.10 over the "
+        "rule alone on validation seeds), gained +0.027 [+0.006, +0.048] over the default on "
+        "80 validation seeds and nothing on the held-out ones (its row above; the section "
+        "\"A better rollout continuation\" below). Left: the one-stroke reading of the ground "
+        "(the UCS stays uncertain; the service stores one previous stroke), and "
+        "continuations that plan rather than follow a fixed policy. Distilling the planner "
+        "into the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
     if latency is not None:
         e = latency["service"]["entry_planner"]
@@ -758,34 +805,44 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "Each row one `python bench/planner.py compare --seeds validation ...` run (its command "
         "in its JSON; runs made before `ground` became the default had it off, and their "
         "column says so), 40 validation seeds each, paired per seed with the row of the same "
-        "seeds without ground and with the old defaults (`base`). Chosen: the old defaults "
-        "with ground on; the held-out seeds were run once, with it.",
+        "seeds without ground and with the old defaults (`base`), and with the row of the "
+        "same seeds with ground and the other defaults (`ground`, the planner's default since "
+        "issue 19, item 3). Chosen first: the old defaults with ground on; the held-out seeds "
+        "were run once, with it.",
         "",
         "| file | seeds | ground | candidates | K | H | terminal price | margin [se] | model's "
-        "plan offered | planner - best rule | - base (95% CI) | decision p99 [ms] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "plan offered | rollout continuation | planner - best rule | - base (95% CI) | - ground "
+        "(95% CI) | decision p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
-    held_out_at = report["policies"][-1]["compare_created_at"]
+    held_out_at = default["compare_created_at"]
     bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
+    # The ground planner with the other settings at their defaults: the current default's row.
+    grounds = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_ground")}
+
+    def paired_with(r: dict, other: dict | None) -> str:
+        if other is None or other is r:
+            return "-"
+        b = {x["seed"]: x["planner"]["reward"] for x in other["per_seed"]}
+        return _ci(paired_interval(np.array(
+            [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
+
     for path, r in reports:
         p = r["planner"]
-        base = bases.get(tuple(r["seeds"]))
-        versus = "-"
-        if base is not None and base is not r:
-            b = {x["seed"]: x["planner"]["reward"] for x in base["per_seed"]}
-            versus = _ci(paired_interval(np.array(
-                [x["planner"]["reward"] - b[x["seed"]] for x in r["per_seed"]])))
+        versus = paired_with(r, bases.get(tuple(r["seeds"])))
+        versus_ground = paired_with(r, grounds.get(tuple(r["seeds"])))
         rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
             p.get("fills", []))
-        late = " (run after the held-out one: not used to choose)" if (
+        late = " (run after the default's held-out run: not used to choose it)" if (
             r["created_at"] > held_out_at) else ""
         lines.append(
             f"| `{path.name}`{late} | {r['seeds'][0]}..{r['seeds'][1]} | "
             f"{'on' if p.get('ground') else 'off'} | {'rich' if rich > 7 else 'default'} "
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
-            f"{_ci(r['planner_minus_rule'])} | {versus} | "
+            f"{_continuation_words(p) or 'the rule'} | "
+            f"{_ci(r['planner_minus_rule'])} | {versus} | {versus_ground} | "
             f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
         )
     lines += [
@@ -1043,6 +1100,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the model's own plan is one more candidate at entries")
     c.add_argument("--ground", action=argparse.BooleanOptionalAction, default=DEFAULT_GROUND,
                    help="futures start in the ground the last stroke's wear shows")
+    c.add_argument("--critic-entries", type=int, default=DEFAULT_CRITIC_ENTRIES,
+                   help="rollout entries after the first stroke decided by the model's "
+                        "candidate critic instead of the rule (0: the rule's alone)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
     c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
     c.add_argument("--life-levels", type=_floats, default=None, help="e.g. 0.5")
