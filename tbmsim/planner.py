@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tbmsim.actions import Plan, decode
-from tbmsim.candidates import Candidate, candidate_plans
+from tbmsim.candidates import Candidate, CriticRule, candidate_plans
 from tbmsim.config import SiteConfig
 from tbmsim.policies import UrgencyRule
 from tbmsim.rollout import (
@@ -132,7 +132,7 @@ class RolloutPlanner:
         life_levels: Sequence[float] = (0.5,),
         fills: Sequence[tuple[float, float]] = (),
         ground: bool = DEFAULT_GROUND,
-        critic=None,
+        critic: CriticRule | None = None,
         critic_entries: int = DEFAULT_CRITIC_ENTRIES,
     ) -> None:
         """``critic``: a :class:`tbmsim.candidates.CriticRule` over this very rule (a
