@@ -12,7 +12,7 @@ float32 rounding, not bit for bit (the sums run in another order): the actor
 of torch's MKL one for the 256 x 1,681 output layer), and Q of whole plans (:class:`PlanCritic`),
 with the critic's first layer folded around the plans' encoding: that encoding is -1 everywhere
 but one +1 per acting cutter, so the first layer is a constant plus a few of its columns. Its
-layers are compiled loops (:func:`_plan_first_layer`, :func:`_dense_row`): for three plans
+layers are compiled loops (:func:`_plan_first_layer`, :func:`_dense_rows`): for three plans
 they take half the time of numpy's calls, whose per-call cost and OpenBLAS's small
 matrix-matrix product dominate at that size.
 """
@@ -126,15 +126,13 @@ def _activate(value, activation):  # pragma: no cover - compiled
     return value
 
 
-@numba.njit(cache=True, nogil=True)
-def _dense_row(x, weight_t, bias, activation, out):  # pragma: no cover - compiled
-    """``out = activation(x @ weight_t + bias)`` for one row, float32 in and out. The sums run
-    in float64 and are rounded once (torch's float32 sums round at every step, so this is the
-    module's value to its own rounding), and a row of ``weight_t`` whose input is 0 is never
-    read: after a ReLU half the inputs are, and the weights are most of the memory a request
-    touches."""
+@numba.njit(cache=True, nogil=True, inline="always")
+def _affine(x, weight_t, bias, acc):  # pragma: no cover - compiled
+    """``acc = x @ weight_t + bias`` in float64 (torch's float32 sums round at every step, so
+    rounded once this is the module's value to its own rounding). A row of ``weight_t`` whose
+    input is 0 is never read: after a ReLU half the inputs are, and the weights are most of the
+    memory a request touches."""
     n_out = weight_t.shape[1]
-    acc = np.empty(n_out, dtype=np.float64)
     for k in range(n_out):
         acc[k] = bias[k]
     for i in range(x.shape[0]):
@@ -142,7 +140,15 @@ def _dense_row(x, weight_t, bias, activation, out):  # pragma: no cover - compil
         if xi != 0.0:
             for k in range(n_out):
                 acc[k] += xi * weight_t[i, k]
-    for k in range(n_out):
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dense_row(x, weight_t, bias, activation, out):  # pragma: no cover - compiled
+    """``out = activation(x @ weight_t + bias)`` for one row, float32 in and out, summed as
+    :func:`_affine` sums."""
+    acc = np.empty(weight_t.shape[1], dtype=np.float64)
+    _affine(x, weight_t, bias, acc)
+    for k in range(acc.shape[0]):
         out[k] = _activate(np.float32(acc[k]), activation)
 
 
@@ -159,16 +165,10 @@ def _plan_first_layer(
 ):  # pragma: no cover - compiled
     """The critic's first layer for each plan (:class:`PlanCritic`): the observation's part
     once, then per plan ``offsets[r]:offsets[r + 1]`` of ``indices``, the columns of its acting
-    cutters; summed in float64 as :func:`_dense_row`."""
+    cutters; summed in float64 as :func:`_affine`."""
     n_out = obs_weight_t.shape[1]
     base = np.empty(n_out, dtype=np.float64)
-    for k in range(n_out):
-        base[k] = bias[k]
-    for i in range(obs.shape[0]):
-        xi = np.float64(obs[i])
-        if xi != 0.0:
-            for k in range(n_out):
-                base[k] += xi * obs_weight_t[i, k]
+    _affine(obs, obs_weight_t, bias, base)
     acc = np.empty(n_out, dtype=np.float64)
     for r in range(offsets.shape[0] - 1):
         for k in range(n_out):
@@ -184,11 +184,8 @@ def _plan_first_layer(
 def warm_up_network_kernels() -> None:
     """Compile (or load from numba's cache) the layers' kernels now, not on the first request."""
     weight = np.ones((2, 2), dtype=np.float32)
-    bias = np.zeros(2, dtype=np.float32)
-    out = np.empty(2, dtype=np.float32)
-    _dense_row(np.ones(2, dtype=np.float32), weight, bias, 1, out)
-    _dense_rows(np.ones((1, 2), dtype=np.float32), weight, bias, 1, out.reshape(1, 2))
     hidden = np.empty((1, 2), dtype=np.float32)
+    _dense_rows(np.ones((1, 2), dtype=np.float32), weight, np.zeros(2, dtype=np.float32), 1, hidden)
     _plan_first_layer(
         np.ones(2, dtype=np.float32), weight, np.zeros(2), weight, np.zeros(1, dtype=np.intp),
         np.array([0, 1], dtype=np.intp), 1, hidden,
