@@ -21,7 +21,7 @@ from tbmsim.actions import Plan, apply_plan, decode
 from tbmsim.checkpoint import Checkpoint, HeldOutEvaluation
 from tbmsim.config import SiteConfig
 from tbmsim.policies import best_rule, load_best_rule
-from tbmsim.reward import bearing_failure, stroke_reward
+from tbmsim.reward import bearing_failure, reward
 
 __all__ = [
     "Advice",
@@ -81,13 +81,9 @@ def score_plan(
     outcome = apply_plan(life, plan)
     state = outcome.state
     failed = bearing_failure(state, list(blocky_broken))
-    # Life is never below 0 (the request's lives are checked to be in [0, 1]), so the good
-    # cutters are the non-zero ones: counted once for the reward and the checks.
-    good = int(np.count_nonzero(state))
-    moved = outcome.moved
-    acted = [*outcome.replaced, *moved]
-    span = max(acted) - min(acted) if acted else 0
-    value = stroke_reward(good, outcome.replaced, moved, span, failed, config)
+    value = reward(state, outcome.replaced, outcome.moved, failed, config)
+    # Counted once for the answer and the checks.
+    good = int(np.count_nonzero(state > 0))
     return ScoredPlan(
         plan=plan,
         state_after=state,
