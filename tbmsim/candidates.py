@@ -34,6 +34,12 @@ __all__ = [
 ]
 
 
+# The families a caller gets without naming any (candidate_plans, candidate_masks).
+HORIZONS = (10, 25, 50, 100, 200)
+SPAN_HORIZONS = (100, 300)
+LIFE_LEVELS = (0.3, 0.5)
+
+
 @dataclass(frozen=True)
 class Candidate:
     """A plan to score, with the name of the family it comes from."""
@@ -168,9 +174,9 @@ def candidate_plans(
     life: np.ndarray,
     rule_plan: Plan,
     wear: np.ndarray,
-    horizons: Sequence[float] = (10, 25, 50, 100, 200),
-    span_horizons: Sequence[float] = (100, 300),
-    life_levels: Sequence[float] = (0.3, 0.5),
+    horizons: Sequence[float] = HORIZONS,
+    span_horizons: Sequence[float] = SPAN_HORIZONS,
+    life_levels: Sequence[float] = LIFE_LEVELS,
     fills: Sequence[tuple[float, float]] = (),
 ) -> list[Candidate]:
     """Distinct plans for an entry: the rule's first, then renew the cutters at 0 alone, with
@@ -196,9 +202,9 @@ def candidate_masks(
     life: np.ndarray,
     rule_plan: Plan,
     wear: np.ndarray,
-    horizons: Sequence[float] = (10, 25, 50, 100, 200),
-    span_horizons: Sequence[float] = (100, 300),
-    life_levels: Sequence[float] = (0.3, 0.5),
+    horizons: Sequence[float] = HORIZONS,
+    span_horizons: Sequence[float] = SPAN_HORIZONS,
+    life_levels: Sequence[float] = LIFE_LEVELS,
     fills: Sequence[tuple[float, float]] = (),
 ) -> list[tuple[str, np.ndarray]]:
     """:func:`candidate_plans` after the rule's own, without building the plans: each distinct
