@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from entry_support import entry_states
 
 from tbmsim.actions import Plan
 from tbmsim.config import SiteConfig
@@ -17,20 +18,6 @@ from tbmsim.rollout import sample_futures, urgency_rollout_returns
 TINY = SiteConfig(cutterhead_diameter=2.0, cutter_life=6_000, strokes_per_episode=150)
 
 
-def _entry_states(config: SiteConfig, rule, count: int, seed: int = 3) -> list[np.ndarray]:
-    env = CutterChangingEnv(config=config)
-    life, _ = env.reset(seed=seed)
-    states = []
-    while len(states) < count:
-        if life.min() <= 0:
-            states.append(np.asarray(life, dtype=np.float64).copy())
-        life, _, terminated, truncated, _ = env.step_plan(rule(life))
-        if terminated or truncated:
-            seed += 1
-            life, _ = env.reset(seed=seed)
-    return states
-
-
 def _tiny_rule() -> UrgencyRule:
     return UrgencyRule.for_site(TINY, horizon=10, urgency=2, span_bonus=5)
 
@@ -38,7 +25,7 @@ def _tiny_rule() -> UrgencyRule:
 def test_the_choice_is_a_function_of_the_state_and_the_seed():
     config = SiteConfig()
     rule = best_rule(config=config)
-    states = _entry_states(config, rule, 6)
+    states = entry_states(config, rule, 6, seed=3)
     first = RolloutPlanner(rule, config, futures=64, seed=7)
     again = RolloutPlanner(rule, config, futures=64, seed=7)
     for life in states:
@@ -58,7 +45,7 @@ def test_every_plan_is_valid_and_renews_every_cutter_at_zero():
     rule = best_rule(config=config)
     planner = RolloutPlanner(rule, config, futures=32)
     env = CutterChangingEnv(config=config)
-    for life in _entry_states(config, rule, 8):
+    for life in entry_states(config, rule, 8, seed=3):
         decision = planner.decide(life)
         assert decision is not None
         assert decision.candidates[0].candidate.name == "rule"
@@ -116,7 +103,7 @@ def test_the_chosen_plan_is_no_worse_than_the_rules_on_fresh_futures():
     planner = RolloutPlanner(rule, TINY, futures=256, horizon=60)
     rng = np.random.default_rng(12345)
     overruled = 0
-    for life in _entry_states(TINY, rule, 25):
+    for life in entry_states(TINY, rule, 25, seed=3):
         decision = planner.decide(life)
         if not decision.overrules_rule:
             continue

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from entry_support import entry_states
 
 from research.improve import Futures as PythonFutures
 from research.improve import rollout_returns
 from tbmsim.candidates import candidate_plans
 from tbmsim.config import SiteConfig
-from tbmsim.env import CutterChangingEnv
 from tbmsim.geology import generate_geology
 from tbmsim.policies import UrgencyRule, mean_wear_per_stroke
 from tbmsim.rollout import futures_rng, sample_futures, urgency_rollout_returns
@@ -29,24 +29,13 @@ SITES = {
 }
 
 
-def _entry_states(config: SiteConfig, rule, count: int) -> list[np.ndarray]:
-    env = CutterChangingEnv(config=config)
-    life, _ = env.reset(seed=11)
-    states = []
-    while len(states) < count:
-        if life.min() <= 0:
-            states.append(np.asarray(life, dtype=np.float64).copy())
-        life, *_ = env.step_plan(rule(life))
-    return states
-
-
 @pytest.mark.parametrize("site", list(SITES))
 @pytest.mark.parametrize("terminal_price", [0.0, 1.0])
 def test_kernel_equals_the_python_rollout(site, terminal_price):
     config = SiteConfig().with_overrides(**SITES[site])
     wear = mean_wear_per_stroke(config)
     rule = UrgencyRule(wear=tuple(wear.tolist()), **PARAMS)
-    for life in _entry_states(config, rule, 3):
+    for life in entry_states(config, rule, 3, seed=11):
         candidates = candidate_plans(life, rule(life), wear)
         masks = np.zeros((len(candidates), config.n_cutters), dtype=bool)
         for row, candidate in zip(masks, candidates, strict=True):

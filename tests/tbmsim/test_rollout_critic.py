@@ -8,12 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from entry_support import entry_states
 
 from tbmsim.actions import apply_plan
 from tbmsim.candidates import CandidateCritic, CriticRule, candidate_plans, family_names
 from tbmsim.checkpoint.features import build_observation, site_mean_wear
 from tbmsim.config import SiteConfig
-from tbmsim.env import CutterChangingEnv
 from tbmsim.planner import RolloutPlanner
 from tbmsim.policies import UrgencyRule
 from tbmsim.reward import bearing_failure, reward
@@ -79,24 +79,13 @@ def _python_returns(life, plan, futures, critic, config, critic_entries, termina
     return np.array(out)
 
 
-def _entry_states(config, rule, count):
-    env = CutterChangingEnv(config=config)
-    life, _ = env.reset(seed=7)
-    states = []
-    while len(states) < count:
-        if life.min() <= 0:
-            states.append(np.asarray(life, dtype=np.float64).copy())
-        life, *_ = env.step_plan(rule(life))
-    return states
-
-
 @pytest.mark.parametrize("critic_entries", [1, 3, 1000])
 def test_critic_continuation_equals_the_python_rollout(critic_entries):
     config = SiteConfig(cutterhead_diameter=2.0, cutter_life=60_000)
     critic = _critic_rule(config, seed=critic_entries)
     continuation = critic_continuation(critic, config)
     overruled = 0
-    for life in _entry_states(config, critic.rule, 3):
+    for life in entry_states(config, critic.rule, 3, seed=7):
         candidates = candidate_plans(life, critic.rule(life), critic.wear)
         masks = np.zeros((len(candidates), config.n_cutters), dtype=bool)
         for row, candidate in zip(masks, candidates, strict=True):
@@ -120,7 +109,7 @@ def test_critic_continuation_equals_the_python_rollout(critic_entries):
 def test_no_critic_entries_is_the_plain_rule():
     config = SiteConfig(cutterhead_diameter=2.0, cutter_life=60_000)
     critic = _critic_rule(config, seed=0)
-    life = _entry_states(config, critic.rule, 1)[0]
+    life = entry_states(config, critic.rule, 1, seed=7)[0]
     masks = np.zeros((2, config.n_cutters), dtype=bool)
     masks[:, life <= 0] = True
     masks[1, :3] = True
@@ -146,5 +135,5 @@ def test_the_planner_refuses_a_critic_it_cannot_continue_with():
     planner = RolloutPlanner(critic.rule, config, futures=8, horizon=20, critic=critic,
                              critic_entries=2)
     assert planner.describe()["critic_entries"] == 2
-    life = _entry_states(config, critic.rule, 1)[0]
+    life = entry_states(config, critic.rule, 1, seed=7)[0]
     assert planner.decide(life) == planner.decide(life.copy())
