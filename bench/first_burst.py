@@ -24,7 +24,6 @@ import asyncio
 import json
 import os
 import shlex
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,14 +34,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from serving import (  # noqa: E402
-    free_port,
     percentiles,
     pick_model,
     post_bytes,
     read_response,
+    start_service,
     states,
     stop,
-    wait_ready,
 )
 
 SLOWEST = 5
@@ -97,23 +95,8 @@ def statuses(answers: list[dict]) -> dict[str, int]:
 
 def one_start(args: argparse.Namespace, model_id: str, n_cutters: int, index: int) -> dict:
     folder = Path(tempfile.mkdtemp(prefix="first-burst-", dir=args.database_dir))
-    port = free_port()
-    env = {
-        **os.environ,
-        "TBM_MODELS_DIR": str(args.models_dir),
-        "TBM_DATABASE_URL": f"sqlite:///{folder / 'first-burst.sqlite'}",
-        "TBM_ACTIVE_MODEL": model_id,
-        "TBM_LOG_LEVEL": "WARNING",
-    }
-    env.pop("TBM_API_KEY", None)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(port), "--host",
-         "127.0.0.1", "--workers", "1", "--log-level", "warning", "--no-access-log"],
-        cwd=ROOT,
-        env=env,
-    )
+    port, server = start_service(args.models_dir, folder / "first-burst.sqlite", model_id)
     try:
-        wait_ready(port, server, timeout=120.0)
         lives = states(n_cutters, 512, seed=3_000_000 + index)
         alone = [post_bytes(port, "/recommend", b) for b in stream(lives, f"{index}-a", args.first)]
         burst = [post_bytes(port, "/recommend", b) for b in stream(lives, f"{index}-b", args.burst)]

@@ -61,7 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from serving import free_port, percentiles, post_bytes, read_response, stop, wait_ready  # noqa: E402
+from serving import percentiles, post_bytes, read_response, start_service, stop  # noqa: E402
 
 from tbmsim.actions import decode  # noqa: E402
 from tbmsim.checkpoint import Checkpoint, load_checkpoint  # noqa: E402
@@ -443,7 +443,6 @@ async def _sequential(port: int, bodies: list[dict]) -> list[float]:
 
 
 def latency(args: argparse.Namespace, command: str) -> dict:
-    import subprocess
 
     import torch
 
@@ -460,26 +459,12 @@ def latency(args: argparse.Namespace, command: str) -> dict:
         decide.append(time.perf_counter() - start)
     advisor_plain, advisor_planner = _advisor_path(checkpoint, healthy, args.rounds)
     work = Path(tempfile.mkdtemp(prefix="planner-bench-", dir="/dev/shm"))
-    port = free_port()
-    env = {
-        **os.environ,
-        "TBM_MODELS_DIR": str(_model_folder(args.model).parent),
-        "TBM_DATABASE_URL": f"sqlite:///{work / 'bench.sqlite'}",
-        "TBM_ACTIVE_MODEL": checkpoint.model_id,
-        "TBM_LOG_LEVEL": "WARNING",
-    }
-    env.pop("TBM_API_KEY", None)
-    server = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(port), "--host",
-         "127.0.0.1", "--workers", "1", "--log-level", "warning", "--no-access-log"],
-        cwd=ROOT,
-        env=env,
+    port, server = start_service(
+        _model_folder(args.model).parent, work / "bench.sqlite", checkpoint.model_id
     )
     kinds = {"entry_planner": [], "no_entry_plain": [], "no_entry_planner": []}
     stroke = 0
     try:
-        wait_ready(port, server, timeout=120.0)
-
         def bodies(states: list, planner_on: bool) -> list[dict]:
             nonlocal stroke
             out = []

@@ -30,6 +30,7 @@ __all__ = [
     "post_bytes",
     "read_response",
     "free_port",
+    "start_service",
     "make_stand_in",
     "percentiles",
     "pick_model",
@@ -121,6 +122,38 @@ def wait_ready(port: int, server: subprocess.Popen, timeout: float = 90.0) -> No
             pass
         time.sleep(0.2)
     raise RuntimeError(f"uvicorn on port {port} was not ready within {timeout} s")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def start_service(
+    models_dir: Path, database: Path, model_id: str, timeout: float = 120.0
+) -> tuple[int, subprocess.Popen]:
+    """``uvicorn app.main:app`` on a free loopback port, one worker, without the access line,
+    serving ``model_id`` of ``models_dir`` on the SQLite file ``database``, open (no API key);
+    returns once it answers ``/readyz`` (stopped again if it never does)."""
+    port = free_port()
+    env = {
+        **os.environ,
+        "TBM_MODELS_DIR": str(models_dir),
+        "TBM_DATABASE_URL": f"sqlite:///{database}",
+        "TBM_ACTIVE_MODEL": model_id,
+        "TBM_LOG_LEVEL": "WARNING",
+    }
+    env.pop("TBM_API_KEY", None)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "app.main:app", "--port", str(port), "--host",
+         "127.0.0.1", "--workers", "1", "--log-level", "warning", "--no-access-log"],
+        cwd=ROOT,
+        env=env,
+    )
+    try:
+        wait_ready(port, server, timeout=timeout)
+    except BaseException:
+        stop(server)
+        raise
+    return port, server
 
 
 def stop(server: subprocess.Popen, grace: float = 20.0) -> None:
