@@ -66,33 +66,15 @@ def _pairs(fills: Sequence[tuple[float, float]]) -> tuple[tuple[float, float], .
 
 @dataclass(frozen=True)
 class _Families:
-    """The candidate families of one set of horizons and levels, as arrays ready to compare."""
+    """The candidate families of one set of horizons and levels, as the arrays the compiled
+    masks (:func:`_family_masks`) read: read-only, float64, one value per family."""
 
     names: tuple[str, ...]
-    horizons: np.ndarray  # (h, 1)
-    span_horizons: np.ndarray  # (s, 1)
-    life_levels: np.ndarray  # (l, 1)
-    fills: tuple[tuple[float, float], ...] = ()
-
-    @functools.cached_property
-    def flat_horizons(self) -> np.ndarray:
-        return np.ascontiguousarray(self.horizons.reshape(-1))
-
-    @functools.cached_property
-    def flat_span_horizons(self) -> np.ndarray:
-        return np.ascontiguousarray(self.span_horizons.reshape(-1))
-
-    @functools.cached_property
-    def flat_life_levels(self) -> np.ndarray:
-        return np.ascontiguousarray(self.life_levels.reshape(-1))
-
-    @functools.cached_property
-    def fill_soon(self) -> np.ndarray:
-        return np.asarray([soon for soon, _ in self.fills], dtype=np.float64)
-
-    @functools.cached_property
-    def fill_within(self) -> np.ndarray:
-        return np.asarray([within for _, within in self.fills], dtype=np.float64)
+    horizons: np.ndarray
+    span_horizons: np.ndarray
+    life_levels: np.ndarray
+    fill_soon: np.ndarray
+    fill_within: np.ndarray
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -153,10 +135,10 @@ def _families(
     life_levels: tuple[float, ...],
     fills: tuple[tuple[float, float], ...] = (),
 ) -> _Families:
-    def column(values: tuple[float, ...]) -> np.ndarray:
-        array = np.asarray(values, dtype=np.float64).reshape(-1, 1)
-        array.flags.writeable = False
-        return array
+    def array(values: Sequence[float]) -> np.ndarray:
+        values = np.asarray(values, dtype=np.float64).reshape(-1)
+        values.flags.writeable = False
+        return values
 
     names = (
         ("broken",)
@@ -166,7 +148,12 @@ def _families(
         + tuple(f"fails<{h:g} fill<{f:g}" for h, f in fills)
     )
     return _Families(
-        names, column(horizons), column(span_horizons), column(life_levels), fills
+        names,
+        array(horizons),
+        array(span_horizons),
+        array(life_levels),
+        array([soon for soon, _ in fills]),
+        array([within for _, within in fills]),
     )
 
 
@@ -224,8 +211,8 @@ def candidate_masks(
     # One compiled pass for all the families (each numpy call here costs about a microsecond,
     # and this runs per request at an entry).
     _family_masks(
-        life, wear, families.flat_horizons, families.flat_span_horizons,
-        families.flat_life_levels, families.fill_soon, families.fill_within, masks,
+        life, wear, families.horizons, families.span_horizons, families.life_levels,
+        families.fill_soon, families.fill_within, masks,
     )
     rule_mask = np.zeros(n, dtype=bool)
     rule_mask[list(rule_plan.replace)] = True
