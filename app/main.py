@@ -25,8 +25,8 @@ from app.core.config import Settings
 from app.core.logging import RequestLog, configure_access_log
 from app.db.session import Database
 from app.db.writer import RecommendationWriter
+from app.services import kernels
 from app.services.advisor import Advisor
-from app.services.kernels import warm_up as warm_up_kernels
 from app.services.registry import FleetError, ModelRegistry
 
 log = logging.getLogger("app")
@@ -75,7 +75,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         database.dispose()
         raise
     # The kernels compile or load on first use: pay it here, not in the first request.
-    warm_up_kernels()
+    kernels.warm_up()
     try:
         advisor = Advisor(settings.rule_settings)
     except ValueError as err:
