@@ -6,6 +6,8 @@ message naming the field. It round-trips through YAML so a site can keep its own
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from functools import cached_property
 from pathlib import Path
@@ -15,7 +17,9 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-__all__ = ["JV_ZERO_THRUST", "SiteConfig", "ConfigError", "load_config", "save_config"]
+__all__ = [
+    "JV_ZERO_THRUST", "SiteConfig", "ConfigError", "load_config", "save_config", "site_digest"
+]
 
 # Eq. 2, TF = D * (-523 ln Jv + 2312), is 0 at this joint count and negative above it.
 JV_ZERO_THRUST = math.exp(2312 / 523)
@@ -201,3 +205,9 @@ def load_config(path: str | Path) -> SiteConfig:
 def save_config(config: SiteConfig, path: str | Path) -> None:
     """Write a site configuration as YAML (all fields, so the file is self-contained)."""
     Path(path).write_text(yaml.safe_dump(config.model_dump(), sort_keys=False), encoding="utf-8")
+
+
+def site_digest(site: SiteConfig) -> str:
+    """SHA-256 of the site's canonical JSON: two manifests name the same site when equal."""
+    canonical = json.dumps(site.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()

@@ -40,7 +40,6 @@ Only the decision in force on a recommendation counts: a row that a later correc
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -67,7 +66,7 @@ from tbmsim.checkpoint import (
     load_checkpoint,
     write_manifest,
 )
-from tbmsim.config import SiteConfig
+from tbmsim.config import SiteConfig, site_digest
 from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import TEST_SEED_BASE
 from tbmsim.evaluation import evaluate as evaluate_policy
@@ -568,12 +567,6 @@ def retrain(request: RetrainRequest) -> Checkpoint:
         write_manifest(checkpoint.path, manifest.model_copy(update={"retrain": retrained}))
         checkpoint = load_checkpoint(checkpoint.path)
     return checkpoint
-
-
-def site_digest(site: SiteConfig) -> str:
-    """SHA-256 of the site's canonical JSON: two manifests name the same site when equal."""
-    canonical = json.dumps(site.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
 
 
 def compare_with_parent(

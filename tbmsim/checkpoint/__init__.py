@@ -41,19 +41,23 @@ from tbmsim.checkpoint.features import (
 from tbmsim.checkpoint.files import (
     load_tensors,
     read_manifest,
+    read_planner_evaluation,
     save_tensors,
     sha256_of,
     write_manifest,
+    write_planner_evaluation,
 )
 from tbmsim.checkpoint.loading import Checkpoint, load_checkpoint, scan_models
 from tbmsim.checkpoint.manifest import MANIFEST_FILE, MODEL_ID_PATTERN, SCHEMA_VERSION, Manifest
 from tbmsim.checkpoint.networks import TARGET_PREFIXES
 from tbmsim.checkpoint.summary import (
+    PLANNER_EVALUATION_FILE,
     AgentValidation,
     CalibrationFigures,
     HeldOutEvaluation,
     PairedDifference,
     ParentComparison,
+    PlannerEvaluation,
     PolicyRow,
     RetrainSummary,
     SiteRules,
@@ -74,10 +78,12 @@ __all__ = [
     "HISTORY_FREE_FEATURES",
     "HeldOutEvaluation",
     "MANIFEST_FILE",
+    "PLANNER_EVALUATION_FILE",
     "MODEL_ID_PATTERN",
     "Manifest",
     "OBSERVATION_FEATURES",
     "Observer",
+    "PlannerEvaluation",
     "PairedDifference",
     "ParentComparison",
     "PolicyRow",
@@ -96,9 +102,11 @@ __all__ = [
     "load_tensors",
     "make_feature_rule",
     "read_manifest",
+    "read_planner_evaluation",
     "save_tensors",
     "scan_models",
     "sha256_of",
     "site_mean_wear",
     "write_manifest",
+    "write_planner_evaluation",
 ]

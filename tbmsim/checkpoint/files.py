@@ -20,15 +20,18 @@ from pydantic import ValidationError
 
 from tbmsim.checkpoint.errors import CheckpointError, format_errors
 from tbmsim.checkpoint.manifest import MANIFEST_FILE, Manifest
+from tbmsim.checkpoint.summary import PLANNER_EVALUATION_FILE, PlannerEvaluation
 
 __all__ = [
     "MAX_MANIFEST_BYTES",
     "atomic_write",
     "load_tensors",
     "read_manifest",
+    "read_planner_evaluation",
     "save_tensors",
     "sha256_of",
     "write_manifest",
+    "write_planner_evaluation",
 ]
 
 MAX_MANIFEST_BYTES = 1 << 20
@@ -42,37 +45,62 @@ def sha256_of(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _read_json(path: Path) -> object:
+    """The JSON of a small file of a checkpoint folder, read boundedly."""
+    try:
+        # A FIFO would block the scan forever and /dev/zero would fill the memory: only a
+        # regular file of a manifest's size is read, and no more than that is read from it.
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise CheckpointError(f"{path}: not a regular file")
+        if info.st_size > MAX_MANIFEST_BYTES:
+            raise CheckpointError(f"{path}: {info.st_size} bytes, more than {MAX_MANIFEST_BYTES}")
+        with path.open("rb") as handle:
+            data = handle.read(MAX_MANIFEST_BYTES + 1)
+        if len(data) > MAX_MANIFEST_BYTES:
+            raise CheckpointError(f"{path}: grew past {MAX_MANIFEST_BYTES} bytes")
+        text = data.decode("utf-8")
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{path}: cannot read: {err}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: not valid JSON: {err}") from None
+
+
 def read_manifest(path: str | Path) -> Manifest:
     """Read and validate ``manifest.json`` of a checkpoint folder (or the file itself)."""
     path = Path(path)
     manifest_path = path / MANIFEST_FILE if path.is_dir() else path
-    try:
-        # A FIFO would block the scan forever and /dev/zero would fill the memory: only a
-        # regular file of a manifest's size is read, and no more than that is read from it.
-        info = manifest_path.stat()
-        if not stat.S_ISREG(info.st_mode):
-            raise CheckpointError(f"{manifest_path}: not a regular file")
-        if info.st_size > MAX_MANIFEST_BYTES:
-            raise CheckpointError(
-                f"{manifest_path}: {info.st_size} bytes, more than {MAX_MANIFEST_BYTES}"
-            )
-        with manifest_path.open("rb") as handle:
-            data = handle.read(MAX_MANIFEST_BYTES + 1)
-        if len(data) > MAX_MANIFEST_BYTES:
-            raise CheckpointError(f"{manifest_path}: grew past {MAX_MANIFEST_BYTES} bytes")
-        text = data.decode("utf-8")
-    except FileNotFoundError:
-        raise CheckpointError(f"{manifest_path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{manifest_path}: cannot read: {err}") from None
-    try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise CheckpointError(f"{manifest_path}: not valid JSON: {err}") from None
+    raw = _read_json(manifest_path)
     try:
         return Manifest.model_validate(raw)
     except ValidationError as err:
         raise CheckpointError(f"{manifest_path}: invalid manifest: {format_errors(err)}") from None
+
+
+def read_planner_evaluation(folder: str | Path) -> PlannerEvaluation | None:
+    """The folder's ``planner_evaluation.json``, validated (None where there is none)."""
+    path = Path(folder) / PLANNER_EVALUATION_FILE
+    if not path.exists() and not path.is_symlink():
+        return None
+    raw = _read_json(path)
+    try:
+        return PlannerEvaluation.model_validate(raw)
+    except ValidationError as err:
+        raise CheckpointError(
+            f"{path}: invalid planner evaluation: {format_errors(err)}"
+        ) from None
+
+
+def write_planner_evaluation(folder: str | Path, evaluation: PlannerEvaluation) -> Path:
+    """Write ``planner_evaluation.json`` atomically (validated again first); its path."""
+    PlannerEvaluation.model_validate(evaluation.model_dump())
+    path = Path(folder) / PLANNER_EVALUATION_FILE
+    atomic_write(path, (evaluation.model_dump_json(indent=1) + "\n").encode("utf-8"))
+    return path
 
 
 def load_tensors(path: Path, sha256: str) -> dict[str, torch.Tensor]:

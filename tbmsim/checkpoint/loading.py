@@ -24,10 +24,11 @@ from tbmsim.checkpoint.features import (
     make_feature_rule,
     site_mean_wear,
 )
-from tbmsim.checkpoint.files import load_tensors, read_manifest
+from tbmsim.checkpoint.files import load_tensors, read_manifest, read_planner_evaluation
 from tbmsim.checkpoint.manifest import MANIFEST_FILE, Manifest
 from tbmsim.checkpoint.networks import PolicyNetworks, build_networks
-from tbmsim.config import ConfigError, SiteConfig, build_config
+from tbmsim.checkpoint.summary import PlannerEvaluation
+from tbmsim.config import ConfigError, SiteConfig, build_config, site_digest
 from tbmsim.policies import make_rule
 
 __all__ = ["CLOSE_CALL", "Checkpoint", "load_checkpoint", "scan_models"]
@@ -52,6 +53,8 @@ class Checkpoint:
     n_cutters: int
     weights: dict[str, torch.Tensor] = field(repr=False)
     _networks: PolicyNetworks = field(repr=False)
+    planner_evaluation: PlannerEvaluation | None = field(default=None, repr=False)
+    """The folder's ``planner_evaluation.json`` (None: the planner was not measured with it)."""
 
     @property
     def algorithm(self) -> str:
@@ -135,6 +138,11 @@ class Checkpoint:
         service's baseline for it (None when the manifest carries no site rules)."""
         rules = self.site_rules
         return None if rules is None else rules[self.manifest.site_rules.best]
+
+    @functools.cached_property
+    def site_sha256(self) -> str:
+        """SHA-256 of the model's site's canonical JSON (``tbmsim.config.site_digest``)."""
+        return site_digest(self.site_config)
 
     @functools.cached_property
     def mean_wear(self) -> np.ndarray:
@@ -301,7 +309,8 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         rule = make_feature_rule(manifest.feature_rule, site)
     except ValueError as err:
         raise CheckpointError(f"{manifest_path}: feature_rule: {err}") from None
-    checkpoint = Checkpoint(folder, manifest, site, n, weights, networks)
+    planner_evaluation = read_planner_evaluation(folder)
+    checkpoint = Checkpoint(folder, manifest, site, n, weights, networks, planner_evaluation)
     # Built once here, where errors are reported, not on a request's first use.
     checkpoint.__dict__["feature_rule"] = rule
     checkpoint.__dict__["feature_critic"] = _load_feature_critic(folder, manifest, site, rule)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -21,8 +21,11 @@ __all__ = [
     "AgentValidation",
     "CalibrationFigures",
     "HeldOutEvaluation",
+    "PLANNER_EVALUATION_FILE",
     "PairedDifference",
     "ParentComparison",
+    "PlannerDecisionTimes",
+    "PlannerEvaluation",
     "PolicyRow",
     "RetrainSummary",
     "SiteRules",
@@ -324,3 +327,69 @@ class RetrainSummary(_Summary):
     versus_parent: ParentComparison | None = Field(
         None, description="The paired held-out comparison with the parent (None: not run)."
     )
+
+
+PLANNER_EVALUATION_FILE = "planner_evaluation.json"
+
+
+class PlannerDecisionTimes(_Summary):
+    """Seconds per entry decision inside the evaluation (beside other work on shared cores)."""
+
+    p50: float = Field(ge=0)
+    p99: float = Field(ge=0)
+    max: float = Field(ge=0)
+
+
+class PlannerEvaluation(_Summary):
+    """The rollout planner of ``POST /recommend`` (``"planner": "rollout"``) with this model on
+    held-out episodes: the planner's plan at every entry state, the model's elsewhere, paired
+    per seed against the model's best rule and against the model alone. Written by
+    ``python -m trainer evaluate-planner MODEL --write`` into the model's folder as
+    ``planner_evaluation.json``; read by the service, which reports it with every planned answer
+    and advises the rule's plan at entries where the planner lost to the rule. It holds for the
+    model whose weights, site and planner settings it names, and for no other."""
+
+    schema_version: Literal[1] = 1
+    model_id: str
+    weights_sha256: str = Field(pattern=r"^[0-9a-f]{64}$", description="The model's weights.")
+    site_sha256: str = Field(
+        pattern=r"^[0-9a-f]{64}$", description="SHA-256 of the model's site's canonical JSON."
+    )
+    seed: int = Field(description="First episode seed; the episodes are seed .. seed+episodes-1.")
+    episodes: int = Field(ge=1)
+    strokes_per_episode: int = Field(ge=1)
+    evaluated_at: datetime
+    planner: dict[str, Any] = Field(
+        description="The planner's settings (tbmsim.planner.RolloutPlanner.describe()); the "
+        "service uses this evaluation only for a planner with the same."
+    )
+    best_rule: str = Field(description="The rule the planner continues with and is paired with.")
+    mean_reward: dict[Literal["rule", "model", "planner"], float]
+    entries_per_episode: dict[Literal["rule", "model", "planner"], float]
+    replaced_per_episode: dict[Literal["rule", "model", "planner"], float]
+    planner_minus_rule: PairedDifference
+    planner_minus_model: PairedDifference
+    model_minus_rule: PairedDifference
+    decisions: int = Field(ge=0, description="Entry states the planner decided.")
+    overruled: int = Field(ge=0, description="Of those, where its plan was not the rule's.")
+    decision_seconds: PlannerDecisionTimes | None = Field(
+        description="None where the planner decided no entry."
+    )
+    command: list[str] = Field(default_factory=list, description="The command that wrote it.")
+
+    @model_validator(mode="after")
+    def _paired_on_the_same_episodes(self) -> PlannerEvaluation:
+        for name in ("planner_minus_rule", "planner_minus_model", "model_minus_rule"):
+            paired = getattr(self, name)
+            if paired.n != self.episodes:
+                raise ValueError(f"{name}.n {paired.n} is not episodes {self.episodes}")
+        for name in ("planner_minus_rule", "model_minus_rule"):
+            if getattr(self, name).versus != self.best_rule:
+                raise ValueError(f"{name}.versus is not best_rule {self.best_rule!r}")
+        if self.overruled > self.decisions:
+            raise ValueError(f"overruled {self.overruled} exceeds decisions {self.decisions}")
+        return self
+
+    @property
+    def seeds(self) -> range:
+        return range(self.seed, self.seed + self.episodes)
