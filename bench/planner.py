@@ -45,7 +45,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import multiprocessing
 import os
 import platform
 import shlex
@@ -70,7 +69,6 @@ from tbmsim.evaluation import (  # noqa: E402
     TEST_SEED_BASE,
     VALIDATION_SEED_BASE,
     paired_interval,
-    run_episode,
 )
 from tbmsim.planner import (  # noqa: E402
     DEFAULT_CRITIC_ENTRIES,
@@ -79,9 +77,9 @@ from tbmsim.planner import (  # noqa: E402
     DEFAULT_HORIZON,
     DEFAULT_MARGIN_SE,
     DEFAULT_TERMINAL_PRICE,
-    PlannerPolicy,
     RolloutPlanner,
 )
+from trainer.planner_evaluation import build_planner, planner_rule, play_seeds  # noqa: E402
 
 SECTION = "planner"
 SEED_BASES = {"test": TEST_SEED_BASE, "validation": VALIDATION_SEED_BASE}
@@ -96,71 +94,7 @@ def _model_folder(model: str) -> Path:
 
 def _baseline(checkpoint: Checkpoint):
     """The rule the service compares the model with (and the planner continues with)."""
-    from app.services.advisor import Advisor
-
-    return Advisor().baseline_for(checkpoint)
-
-
-_WORKER: dict = {}
-
-
-def _with_critic(settings: dict, checkpoint: Checkpoint) -> dict:
-    """The planner's settings with the model's candidate critic to continue its rollouts with,
-    where they ask for one (``critic_entries``)."""
-    if not settings.get("critic_entries"):
-        return settings
-    return {**settings, "critic": checkpoint.feature_critic}
-
-
-def _init_worker(model: str, settings: dict, offer_model: bool = False) -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    checkpoint = load_checkpoint(_model_folder(model))
-    rule = _baseline(checkpoint)
-    _WORKER.update(
-        checkpoint=checkpoint,
-        rule=rule,
-        planner=RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint)),
-        env=CutterChangingEnv(config=checkpoint.site_config),
-        offer_model=offer_model,
-    )
-
-
-def _episode_figures(record) -> dict:
-    return {
-        "reward": record.total_reward,
-        "entries": record.entries,
-        "replaced": int(sum(map(len, record.replaced))),
-        "bearing_failures": int(record.bearing_failures),
-    }
-
-
-def _play_seed(seed: int) -> dict:
-    from trainer.evaluate import CheckpointPolicy
-
-    w = _WORKER
-    env = w["env"]
-    rule = run_episode(w["rule"], env, seed)
-    model = run_episode(CheckpointPolicy(w["checkpoint"]), env, seed)
-    policy = PlannerPolicy(
-        w["planner"], CheckpointPolicy(w["checkpoint"]), offer_elsewhere=w["offer_model"]
-    )
-    start = time.perf_counter()
-    planned = run_episode(policy, env, seed)
-    wall = time.perf_counter() - start
-    return {
-        "seed": seed,
-        "rule": _episode_figures(rule),
-        "model": _episode_figures(model),
-        "planner": {
-            **_episode_figures(planned),
-            "decisions": policy.decisions,
-            "overruled": policy.overruled,
-            "decision_seconds": policy.seconds,
-            "episode_seconds": wall,
-        },
-    }
+    return planner_rule(checkpoint)
 
 
 def _ci(p: dict) -> str:
@@ -186,21 +120,21 @@ def compare(args: argparse.Namespace, command: str) -> dict:
     seeds = list(range(base + args.offset, base + args.offset + args.episodes))
     checkpoint = load_checkpoint(_model_folder(args.model))
     rule = _baseline(checkpoint)
-    planner = RolloutPlanner(rule, checkpoint.site_config, **_with_critic(settings, checkpoint))
+    planner = build_planner(checkpoint, settings)
     start = time.perf_counter()
-    context = multiprocessing.get_context("spawn")
-    with context.Pool(
-        args.workers, initializer=_init_worker, initargs=(args.model, settings, args.offer_model)
-    ) as pool:
-        rows = []
-        for row in pool.imap(_play_seed, seeds):
-            rows.append(row)
-            print(
-                f"seed {row['seed']}: rule {row['rule']['reward']:.3f} model "
-                f"{row['model']['reward']:.3f} planner {row['planner']['reward']:.3f} "
-                f"({row['planner']['episode_seconds']:.1f} s)",
-                flush=True,
-            )
+
+    def progress(row: dict) -> None:
+        print(
+            f"seed {row['seed']}: rule {row['rule']['reward']:.3f} model "
+            f"{row['model']['reward']:.3f} planner {row['planner']['reward']:.3f} "
+            f"({row['planner']['episode_seconds']:.1f} s)",
+            flush=True,
+        )
+
+    rows = play_seeds(
+        _model_folder(args.model), seeds, settings, args.workers, args.offer_model,
+        progress,
+    )
     wall = time.perf_counter() - start
     reward = {k: np.array([r[k]["reward"] for r in rows]) for k in ("rule", "model", "planner")}
     decision_s = np.concatenate([r["planner"]["decision_seconds"] for r in rows])

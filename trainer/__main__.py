@@ -95,6 +95,22 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--write-manifest", action="store_true",
                           help="store the comparison as the manifest's 'evaluation'")
 
+    planner = sub.add_parser(
+        "evaluate-planner",
+        help="the service's rollout planner with a model vs its rule and the model alone",
+    )
+    planner.add_argument("model", help="checkpoint folder, or a model id under models/")
+    planner.add_argument("--episodes", type=positive_int, default=100,
+                         help="held-out episodes (default 100; at least 2)")
+    planner.add_argument("--seed", type=non_negative_int, default=None,
+                         help="first seed (default tbmsim.evaluation.TEST_SEED_BASE)")
+    planner.add_argument("--workers", type=positive_int, default=1,
+                         help="processes playing the seeds (default 1)")
+    planner.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    planner.add_argument("--write", action="store_true",
+                         help="store it as the model folder's planner_evaluation.json, which "
+                         "the service reads")
+
     optimize = sub.add_parser("optimize", help="Optuna search over a preset's hyperparameters")
     optimize.add_argument("--preset", default="cpu-td3", help="preset to start from")
     optimize.add_argument("--set", dest="overrides", action="append", default=[],
@@ -343,6 +359,39 @@ def _run_evaluate(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def _run_evaluate_planner(args: argparse.Namespace, argv: list[str]) -> int:
+    from tbmsim.evaluation import TEST_SEED_BASE
+    from trainer.planner_evaluation import (
+        evaluate_planner,
+        planner_table,
+        store_planner_evaluation,
+    )
+    from trainer.training import TrainerError
+
+    if args.episodes < 2:
+        raise TrainerError(f"--episodes: at least 2 for a paired interval, got {args.episodes}")
+    checkpoint = resolve_model(args.model)
+    seed = TEST_SEED_BASE if args.seed is None else args.seed
+
+    def progress(row: dict) -> None:
+        print(
+            f"seed {row['seed']}: rule {row['rule']['reward']:.3f} model "
+            f"{row['model']['reward']:.3f} planner {row['planner']['reward']:.3f}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    evaluation = evaluate_planner(
+        checkpoint, episodes=args.episodes, seed=seed, workers=args.workers,
+        command=_command_line(argv), on_row=progress,
+    )
+    print(evaluation.model_dump_json(indent=1) if args.json else planner_table(evaluation))
+    if args.write:
+        path = store_planner_evaluation(checkpoint, evaluation)
+        print(f"planner evaluation stored in {path}", file=sys.stderr)
+    return 0
+
+
 def _run_results(args: argparse.Namespace, argv: list[str]) -> int:
     from tbmsim.evaluation import TEST_SEED_BASE
     from trainer.results import ResultsError, results_markdown
@@ -491,7 +540,8 @@ def main(argv: list[str] | None = None) -> int:
     from trainer.report.cli import run_report
     from trainer.training import TrainerError
 
-    handlers = {"train": _run_train, "evaluate": _run_evaluate, "optimize": _run_optimize,
+    handlers = {"train": _run_train, "evaluate": _run_evaluate,
+                "evaluate-planner": _run_evaluate_planner, "optimize": _run_optimize,
                 "retrain": _run_retrain, "calibrate": _run_calibrate, "report": run_report,
                 "results": _run_results,
                 "upgrade-manifest": _run_upgrade_manifest}
