@@ -258,6 +258,27 @@ class PlannerCandidate(BaseModel):
     standard_error: float = Field(description="Standard error of that mean (paired futures).")
 
 
+class PlannerPaired(BaseModel):
+    """One paired difference per episode on the same held-out seeds, with its 95% t interval."""
+
+    versus: str = Field(description="What the planner (or the model) is paired with.")
+    mean: float
+    ci95_low: float | None
+    ci95_high: float | None
+
+
+class PlannerHeldOut(BaseModel):
+    """The planner with this model on held-out episodes of its site (`python -m trainer
+    evaluate-planner MODEL --write`, the model folder's planner_evaluation.json)."""
+
+    episodes: int
+    seed: int = Field(description="First seed; the episodes are seed .. seed+episodes-1.")
+    evaluated_at: datetime
+    planner_minus_rule: PlannerPaired
+    planner_minus_model: PlannerPaired
+    model_minus_rule: PlannerPaired
+
+
 class PlannerReport(BaseModel):
     """What the rollout planner did for this request (null without `planner`)."""
 
@@ -280,6 +301,12 @@ class PlannerReport(BaseModel):
         "with and the candidate families' horizons and levels."
     )
     seconds: float = Field(description="Time the planner took for this state.")
+    held_out: PlannerHeldOut | None = Field(
+        description="How this planner did with this model on held-out episodes, paired per "
+        "seed; null where it was not measured with this model, site, rule and settings (then "
+        "every entry answer warns so). Where it lost to the rule on average, the rule's plan "
+        "is advised at entries where the two differ."
+    )
 
 
 class Baseline(PlanScore):

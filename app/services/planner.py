@@ -22,14 +22,16 @@ import numpy as np
 
 from app.services.advisor import Advice, Advisor, PlanValues, score_plan
 from tbmsim.actions import Plan, encode, moves_to_json
-from tbmsim.checkpoint import Checkpoint
+from tbmsim.checkpoint import Checkpoint, PlannerEvaluation
 from tbmsim.planner import PlannerDecision, RolloutPlanner
 from tbmsim.policies import UrgencyRule
 
 __all__ = [
     "PlannerUnavailableError",
+    "held_out_words",
     "planned_advice",
     "planner_for",
+    "planner_held_out",
     "report_of",
     "warm_up_planner",
 ]
@@ -49,6 +51,33 @@ class Planned:
     model_plan: Plan | None
     seconds: float
     settings: dict
+    held_out: PlannerEvaluation | None = None
+
+
+def planner_held_out(checkpoint: Checkpoint, planner: RolloutPlanner) -> PlannerEvaluation | None:
+    """The model folder's planner evaluation where it measured this planner with this model:
+    the same weights, site, rule and settings (``python -m trainer evaluate-planner``); None
+    otherwise, or where it has no interval to judge by."""
+    evaluation = checkpoint.planner_evaluation
+    if (
+        evaluation is None
+        or evaluation.weights_sha256 != checkpoint.manifest.weights_sha256
+        or evaluation.site_sha256 != checkpoint.site_sha256
+        or evaluation.best_rule != planner.rule.name
+        or evaluation.planner != planner.describe()
+        or evaluation.planner_minus_rule.ci95_low is None
+    ):
+        return None
+    return evaluation
+
+
+def held_out_words(evaluation: PlannerEvaluation) -> str:
+    """What the planner's held-out evaluation says, in one clause."""
+    p = evaluation.planner_minus_rule
+    return (
+        f"on {evaluation.episodes} held-out episodes the rollout planner with this model scored "
+        f"{p.mean:+.2f} [{p.ci95_low:+.2f}, {p.ci95_high:+.2f}] per episode against {p.versus}"
+    )
 
 
 _LOCK = threading.Lock()
@@ -110,8 +139,9 @@ def planned_advice(
     observes of the last stroke (as the advisor got it); ``ground_previous``: the life after the
     stroke just before this one, which a planner with ``ground`` reads the ground from."""
     settings = planner.describe()
+    held_out = planner_held_out(checkpoint, planner)
     if life.min() > 0.0:
-        return advice, Planned(False, None, None, 0.0, settings)
+        return advice, Planned(False, None, None, 0.0, settings, held_out)
     start = time.perf_counter()
     # The stored life after the last stroke's plan: a planner with ``ground`` reads from its
     # wear the ground being bored (tbmsim.rollout.last_rotations); ignored otherwise.
@@ -131,6 +161,19 @@ def planned_advice(
     if scored.warnings and not advice.baseline.warnings:
         source = "baseline"
         warnings.append("the rule-based plan passes the safety checks that this plan fails")
+    if held_out is None:
+        warnings.append(
+            f"the rollout planner has not been measured with model {checkpoint.model_id} and "
+            f"these settings on held-out episodes (python -m trainer evaluate-planner "
+            f"{checkpoint.model_id} --write)"
+        )
+    elif held_out.planner_minus_rule.mean < 0 and decision.plan != advice.baseline.plan:
+        # As for the model itself (app.services.advisor): a recommender that lost to the rule
+        # on whole held-out episodes does not overrule it.
+        source = "baseline"
+        warnings.append(
+            f"{held_out_words(held_out)}; where their plans differ the rule's is advised"
+        )
     observation = checkpoint.observe(life, previous_after)
     values = None
     q_value = None
@@ -149,12 +192,31 @@ def planned_advice(
         recommended_source=source,
         values=values,
     )
-    return planned, Planned(True, decision, model_plan, seconds, settings)
+    return planned, Planned(True, decision, model_plan, seconds, settings, held_out)
+
+
+def _held_out_report(evaluation: PlannerEvaluation | None) -> dict | None:
+    if evaluation is None:
+        return None
+
+    def paired(p) -> dict:
+        return {"versus": p.versus, "mean": p.mean, "ci95_low": p.ci95_low,
+                "ci95_high": p.ci95_high}
+
+    return {
+        "episodes": evaluation.episodes,
+        "seed": evaluation.seed,
+        "evaluated_at": evaluation.evaluated_at,
+        "planner_minus_rule": paired(evaluation.planner_minus_rule),
+        "planner_minus_model": paired(evaluation.planner_minus_model),
+        "model_minus_rule": paired(evaluation.model_minus_rule),
+    }
 
 
 def report_of(planned: Planned) -> dict:
     """The answer's ``planner`` field."""
     decision = planned.decision
+    held_out = _held_out_report(planned.held_out)
     if decision is None:
         return {
             "name": "rollout",
@@ -166,6 +228,7 @@ def report_of(planned: Planned) -> dict:
             "candidates": [],
             "settings": planned.settings,
             "seconds": 0.0,
+            "held_out": held_out,
         }
     model_plan = planned.model_plan if planned.model_plan is not None else Plan()
     return {
@@ -186,4 +249,5 @@ def report_of(planned: Planned) -> dict:
         ],
         "settings": planned.settings,
         "seconds": planned.seconds,
+        "held_out": held_out,
     }
