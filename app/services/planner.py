@@ -54,29 +54,36 @@ class Planned:
     held_out: PlannerEvaluation | None = None
 
 
-def planner_held_out(checkpoint: Checkpoint, planner: RolloutPlanner) -> PlannerEvaluation | None:
+def planner_held_out(
+    checkpoint: Checkpoint, planner: RolloutPlanner, settings: dict | None = None
+) -> PlannerEvaluation | None:
     """The model folder's planner evaluation where it measured this planner with this model:
     the same weights, site, rule and settings (``python -m trainer evaluate-planner``); None
-    otherwise, or where it has no interval to judge by."""
+    otherwise, or where it has no interval to judge by. ``settings``: ``planner.describe()``
+    when the caller has it already."""
     evaluation = checkpoint.planner_evaluation
     if (
         evaluation is None
         or evaluation.weights_sha256 != checkpoint.manifest.weights_sha256
         or evaluation.site_sha256 != checkpoint.site_sha256
         or evaluation.best_rule != planner.rule.name
-        or evaluation.planner != planner.describe()
+        or evaluation.planner != (planner.describe() if settings is None else settings)
         or evaluation.planner_minus_rule.ci95_low is None
     ):
         return None
     return evaluation
 
 
-def held_out_words(evaluation: PlannerEvaluation) -> str:
-    """What the planner's held-out evaluation says, in one clause."""
-    p = evaluation.planner_minus_rule
+def held_out_words(evaluation: PlannerEvaluation, against: str = "rule") -> str:
+    """What the planner's held-out evaluation says against the rule (or the ``model``)."""
+    if against == "model":
+        p, versus = evaluation.planner_minus_model, "the model alone"
+    else:
+        p = evaluation.planner_minus_rule
+        versus = p.versus
     return (
         f"on {evaluation.episodes} held-out episodes the rollout planner with this model scored "
-        f"{p.mean:+.2f} [{p.ci95_low:+.2f}, {p.ci95_high:+.2f}] per episode against {p.versus}"
+        f"{p.mean:+.2f} [{p.ci95_low:+.2f}, {p.ci95_high:+.2f}] per episode against {versus}"
     )
 
 
@@ -139,7 +146,7 @@ def planned_advice(
     observes of the last stroke (as the advisor got it); ``ground_previous``: the life after the
     stroke just before this one, which a planner with ``ground`` reads the ground from."""
     settings = planner.describe()
-    held_out = planner_held_out(checkpoint, planner)
+    held_out = planner_held_out(checkpoint, planner, settings)
     if life.min() > 0.0:
         return advice, Planned(False, None, None, 0.0, settings, held_out)
     start = time.perf_counter()
@@ -149,8 +156,21 @@ def planned_advice(
     assert decision is not None  # a cutter is at 0
     seconds = time.perf_counter() - start
     config = checkpoint.site_config
-    scored = score_plan(life, decision.plan, blocky_broken, config)
     model_plan = advice.model_plan.plan
+    if (
+        held_out is not None
+        and held_out.planner_minus_model.mean < 0
+        and decision.plan != model_plan
+    ):
+        # The option is there to do better than the model; where it did worse on whole
+        # held-out episodes, the model's own advice (plan, checks, source) stands.
+        kept = replace(advice, warnings=[
+            *advice.warnings,
+            f"{held_out_words(held_out, 'model')}; the model's advice is given, as without "
+            f"the planner (its plan: {decision.name})",
+        ])
+        return kept, Planned(True, decision, model_plan, seconds, settings, held_out)
+    scored = score_plan(life, decision.plan, blocky_broken, config)
     warnings = list(scored.warnings)
     if decision.plan != model_plan:
         warnings.append(

@@ -62,7 +62,8 @@ def test_the_command_writes_the_episodes_it_played(measured):
     checkpoint = load_checkpoint(measured / MODEL)
     assert evaluation.weights_sha256 == checkpoint.manifest.weights_sha256
     assert evaluation.site_sha256 == checkpoint.site_sha256
-    assert evaluation.best_rule == best_rule(config=SMALL_SITE).name == planner_rule(checkpoint).name
+    rule_name = best_rule(config=SMALL_SITE).name
+    assert evaluation.best_rule == rule_name == planner_rule(checkpoint).name
     assert evaluation.command[:4] == ["python", "-m", "trainer", "evaluate-planner"]
     # The rule's rewards, played again here, are the ones the pairs were taken against.
     env = CutterChangingEnv(config=SMALL_SITE)
@@ -108,13 +109,8 @@ def test_an_unmeasured_planner_says_so(client):
 def test_a_planner_that_lost_to_the_rule_does_not_overrule_it(make_client, measured, tmp_path):
     root = tmp_path / "models"
     shutil.copytree(measured, root)
-    evaluation = read_planner_evaluation(root / MODEL)
-    lost = evaluation.planner_minus_rule.model_copy(
-        update={"mean": -0.5, "ci95_low": -0.6, "ci95_high": -0.4, "per_seed": [-0.5, -0.5]}
-    )
-    store_planner_evaluation(
-        load_checkpoint(root / MODEL), evaluation.model_copy(update={"planner_minus_rule": lost})
-    )
+    # Lost to the rule, not to the model (as a model far below its rule can make it).
+    _store_with(root, planner_minus_rule=(-0.5, -0.6, -0.4), planner_minus_model=(0.1, 0.0, 0.2))
     client = make_client(models_dir=root)
     overruled = 0
     for life in OVERRULED:
@@ -131,6 +127,35 @@ def test_a_planner_that_lost_to_the_rule_does_not_overrule_it(make_client, measu
         else:
             assert answer["recommended_source"] == "planner"
     assert overruled > 0, "the states must include one where the planner overrules the rule"
+
+
+def _store_with(root: Path, **pairs) -> None:
+    """The measured evaluation with some paired differences replaced (mean, low, high)."""
+    evaluation = read_planner_evaluation(root / MODEL)
+    update = {}
+    for name, (mean, low, high) in pairs.items():
+        update[name] = getattr(evaluation, name).model_copy(update={
+            "mean": mean, "ci95_low": low, "ci95_high": high, "per_seed": [mean, mean],
+        })
+    store_planner_evaluation(load_checkpoint(root / MODEL), evaluation.model_copy(update=update))
+
+
+def test_a_planner_that_lost_to_the_model_leaves_the_models_advice(make_client, measured, tmp_path):
+    root = tmp_path / "models"
+    shutil.copytree(measured, root)
+    _store_with(root, planner_minus_model=(-0.2, -0.3, -0.1))
+    client = make_client(models_dir=root)
+    for life in OVERRULED:
+        plain = client.post("/recommend", json={"cutter_life": life}).json()
+        planned = _post(client, life)
+        # The idle model never acts, so the planner's plan always differs from the model's.
+        assert planned["planner"]["entry"] is True and planned["planner"]["chosen"] is not None
+        for key in ("replace", "move", "recommended_source", "estimated_reward", "baseline"):
+            assert planned[key] == plain[key], key
+        assert planned["warnings"][:-1] == plain["warnings"]
+        assert "scored -0.20 [-0.30, -0.10] per episode against the model alone" in (
+            planned["warnings"][-1]
+        )
 
 
 @pytest.mark.parametrize(
