@@ -7,6 +7,7 @@ paired held-out comparison and latency.
     python bench/planner.py latency [--states 300] [--rounds 3]
         [--out bench/results/planner_latency.json]
     python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
+    python bench/planner.py models [MODEL ...] [--doc docs/results.md]
     python bench/planner.py distilled MODEL [MODEL ...]
         [--compare bench/results/planner_compare_ground.json] [--agreement-episodes N]
         [--out bench/results/planner_distilled.json] [--doc docs/results.md]
@@ -29,6 +30,11 @@ the same entry states. The service's planner has the defaults of ``tbmsim.planne
 is asserted.
 
 ``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
+
+``models`` tabulates the planner with each model from the model folders'
+``planner_evaluation.json`` (``python -m trainer evaluate-planner MODEL --write``), and with
+``--doc`` rewrites the section between ``<!-- begin planner-models -->`` and ``<!-- end
+planner-models -->``.
 
 ``distilled`` pairs models taught by the planner (``python -m trainer train --set
 teacher=planner``) with a held-out ``compare`` run, seed by seed, without playing an episode
@@ -992,6 +998,51 @@ def distilled_markdown(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def models_markdown(folders: list[Path], command: str) -> str:
+    """The planner with every model that has a ``planner_evaluation.json``, one row each, read
+    from the files (``python -m trainer evaluate-planner MODEL --write``)."""
+    from tbmsim.checkpoint import read_planner_evaluation
+
+    def interval(p) -> str:
+        return f"{p.mean:+.3f} [{p.ci95_low:+.3f}, {p.ci95_high:+.3f}]"
+
+    lines = [
+        f"<!-- begin {SECTION}-models -->",
+        "## The planner with every shipped model",
+        "",
+        f"Written by `{command}` from each model folder's `planner_evaluation.json`, which "
+        "`python -m trainer evaluate-planner MODEL --episodes 100 --workers 2 --write` wrote "
+        "(its command is in the file; docs/trainer.md). Each row: the service's planner "
+        "(`\"planner\": \"rollout\"`, its default settings) with that model on its own site's "
+        "held-out seeds, paired per seed with the model's best rule and with the model alone. "
+        "The service reports the row's numbers with every planned answer for that model "
+        "(`planner.held_out`) and advises the rule's plan at entries where the planner "
+        "lost to the rule on average (docs/service.md, \"The planner\").",
+        "",
+        "| model | cutters | cutter life [m] | best rule | episodes | planner - best rule (95% CI) "
+        "| planner - model (95% CI) | model - best rule (95% CI) | entries / episode (planner, "
+        "rule) | overruled / decided | decision p50 / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for folder in folders:
+        e = read_planner_evaluation(folder)
+        if e is None:
+            continue
+        checkpoint = load_checkpoint(folder)
+        site = checkpoint.site_config
+        times = e.decision_seconds
+        timing = "-" if times is None else f"{times.p50 * 1000:.0f} / {times.p99 * 1000:.0f}"
+        lines.append(
+            f"| `{e.model_id}` | {checkpoint.n_cutters} | {site.cutter_life:,.0f} | "
+            f"`{e.best_rule}` | {e.episodes} | {interval(e.planner_minus_rule)} | "
+            f"{interval(e.planner_minus_model)} | {interval(e.model_minus_rule)} | "
+            f"{e.entries_per_episode['planner']:.1f}, {e.entries_per_episode['rule']:.1f} | "
+            f"{e.overruled} / {e.decisions} | {timing} |"
+        )
+    lines.append(f"<!-- end {SECTION}-models -->")
+    return "\n".join(lines) + "\n"
+
+
 def _write_report(path: Path, report: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
@@ -1058,6 +1109,10 @@ def main(argv: list[str] | None = None) -> int:
                    "the model's plan is the planner's (0: none)")
     d.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_distilled.json")
     d.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    ms = sub.add_parser("models", help="markdown table of the models' planner evaluations")
+    ms.add_argument("models", nargs="*", help="model ids or folders (default: every one under "
+                    "models/ with a planner_evaluation.json)")
+    ms.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
     table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
     table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
@@ -1093,6 +1148,16 @@ def main(argv: list[str] | None = None) -> int:
         text = distilled_markdown(report)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-distil")
+        print(text)
+    elif args.command == "models":
+        folders = (
+            [_model_folder(m) for m in args.models]
+            if args.models
+            else sorted(f.parent for f in (ROOT / "models").glob("*/planner_evaluation.json"))
+        )
+        text = models_markdown(folders, command)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-models")
         print(text)
     elif args.command == "table":
         files = []

@@ -143,3 +143,20 @@ def test_the_advisor_asks_the_default_rule_once_per_request(monkeypatch):
         assert ours.recommended_source == theirs.recommended_source
         assert ours.warnings == theirs.warnings
         assert ours.model_plan.reward == theirs.model_plan.reward
+
+
+def test_the_planner_is_measured_with_every_shipped_model_as_the_service_serves_it():
+    """Each shipped model's planner_evaluation.json measured the planner the service builds for
+    it now (same weights, site, rule and settings), on 100 held-out seeds: a change of the
+    planner's defaults without measuring again fails here, not silently in the service."""
+    from app.services.advisor import Advisor
+    from app.services.planner import planner_for, planner_held_out
+
+    loaded, _ = scan_models(MODELS)
+    advisor = Advisor()
+    for model_id, checkpoint in loaded.items():
+        evaluation = planner_held_out(checkpoint, planner_for(advisor, checkpoint))
+        assert evaluation is not None, model_id
+        assert evaluation.episodes == 100 and evaluation.command[:4] == [
+            "python", "-m", "trainer", "evaluate-planner"
+        ], model_id
