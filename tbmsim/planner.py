@@ -16,10 +16,15 @@ the paired per-future differences, so that noise alone does not overrule the rul
 Outside entry states (no cutter at 0) the planner has nothing to decide: the rule does not enter
 there and :meth:`RolloutPlanner.decide` returns None at once.
 
-The candidate families are those of the best setting of docs/agent.md, 5.1 (horizons
-25/50/100/200, span horizons 100/300, life level 0.5); K = 512 futures of H = 100 strokes,
-terminal price 2 and a margin of 2 se were chosen on validation seeds among the settings
-docs/results.md lists ("Choosing the planner's settings on validation seeds").
+The candidate families are those of the best setting of docs/agent.md, 5.1 on the default
+site (horizons 25/50/100/200, span horizons 100/300, life level 0.5), measured in strokes at
+mean wear. On another site they scale with the site's own rule: horizons of 0.5, 1, 2 and 4
+times its horizon, span horizons of 2 and 6 times (the default site's rule has a horizon of 50,
+so there they are the same numbers); a site whose cutters last a few strokes gets families of a
+few strokes, not of hundreds that would all renew the same cutters (docs/results.md, "The
+planner with every shipped model"). K = 512 futures of H = 100 strokes, terminal price 2 and a
+margin of 2 se were chosen on validation seeds among the settings docs/results.md lists
+("Choosing the planner's settings on validation seeds").
 
 With ``ground`` (the default since issue 19, item 3) the futures do not start in unknown ground:
 the wear of the stroke just bored (the life one stroke before, ``previous``, against the life
@@ -64,12 +69,19 @@ __all__ = [
     "DEFAULT_HORIZON",
     "DEFAULT_MARGIN_SE",
     "DEFAULT_TERMINAL_PRICE",
+    "HORIZON_FACTORS",
     "PlannedCandidate",
     "PlannerDecision",
     "PlannerPolicy",
     "RolloutPlanner",
+    "SPAN_HORIZON_FACTORS",
 ]
 
+# The candidate families' horizons, in multiples of the rule's own horizon: 25/50/100/200 and
+# 100/300 strokes on the default site (rule horizon 50), where they were chosen (docs/agent.md,
+# 5.1); scaled so on other sites (docs/results.md, "The planner with every shipped model").
+HORIZON_FACTORS = (0.5, 1.0, 2.0, 4.0)
+SPAN_HORIZON_FACTORS = (2.0, 6.0)
 # Chosen on validation seeds (docs/results.md, "Choosing the planner's settings"): the best mean
 # gain over the rule of the settings tried there.
 DEFAULT_FUTURES = 512
@@ -127,15 +139,17 @@ class RolloutPlanner:
         seed: int = 0,
         terminal_price: float = DEFAULT_TERMINAL_PRICE,
         margin_se: float = DEFAULT_MARGIN_SE,
-        horizons: Sequence[float] = (25, 50, 100, 200),
-        span_horizons: Sequence[float] = (100, 300),
+        horizons: Sequence[float] | None = None,
+        span_horizons: Sequence[float] | None = None,
         life_levels: Sequence[float] = (0.5,),
         fills: Sequence[tuple[float, float]] = (),
         ground: bool = DEFAULT_GROUND,
         critic: CriticRule | None = None,
         critic_entries: int = DEFAULT_CRITIC_ENTRIES,
     ) -> None:
-        """``critic``: a :class:`tbmsim.candidates.CriticRule` over this very rule (a
+        """``horizons``, ``span_horizons``: the candidate families' (None: the rule's horizon
+        times ``HORIZON_FACTORS`` and ``SPAN_HORIZON_FACTORS``). ``critic``: a
+        :class:`tbmsim.candidates.CriticRule` over this very rule (a
         checkpoint's ``feature_critic``); with ``critic_entries`` > 0 the rollouts continue
         with it instead of the plain rule at their first ``critic_entries`` entries after the
         candidate's stroke (:func:`tbmsim.rollout.urgency_rollout_returns`)."""
@@ -159,6 +173,10 @@ class RolloutPlanner:
         self.seed = int(seed)
         self.terminal_price = float(terminal_price)
         self.margin_se = float(margin_se)
+        if horizons is None:
+            horizons = [rule.horizon * k for k in HORIZON_FACTORS]
+        if span_horizons is None:
+            span_horizons = [rule.horizon * k for k in SPAN_HORIZON_FACTORS]
         self.horizons = tuple(float(h) for h in horizons)
         self.span_horizons = tuple(float(h) for h in span_horizons)
         self.life_levels = tuple(float(v) for v in life_levels)

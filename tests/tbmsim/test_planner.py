@@ -81,6 +81,19 @@ def test_outside_entry_states_there_is_nothing_to_decide():
     assert policy.decisions == 0
 
 
+def test_the_candidate_families_scale_with_the_sites_rule():
+    """The default site's rule (horizon 50) gets the families they were chosen with there; a
+    site whose rule looks a few strokes ahead gets families of a few strokes."""
+    default = RolloutPlanner(best_rule(config=SiteConfig()), SiteConfig())
+    assert default.horizons == (25.0, 50.0, 100.0, 200.0)
+    assert default.span_horizons == (100.0, 300.0)
+    fast = RolloutPlanner(_tiny_rule(), TINY)
+    assert fast.horizons == (5.0, 10.0, 20.0, 40.0) and fast.span_horizons == (20.0, 60.0)
+    given = RolloutPlanner(_tiny_rule(), TINY, horizons=(7,), span_horizons=())
+    assert given.horizons == (7.0,) and given.span_horizons == ()
+    assert fast.describe()["horizons"] == [5.0, 10.0, 20.0, 40.0]
+
+
 def test_the_planner_only_takes_the_urgency_rule_and_sane_settings():
     config = SiteConfig()
     with pytest.raises(TypeError, match="urgency rule"):
