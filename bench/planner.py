@@ -8,6 +8,7 @@ paired held-out comparison and latency.
         [--out bench/results/planner_latency.json]
     python bench/planner.py table 'bench/results/planner_validation_*.json' [--doc docs/results.md]
     python bench/planner.py models [MODEL ...] [--doc docs/results.md]
+    python bench/planner.py families [--doc docs/results.md]
     python bench/planner.py distilled MODEL [MODEL ...]
         [--compare bench/results/planner_compare_ground.json] [--agreement-episodes N]
         [--out bench/results/planner_distilled.json] [--doc docs/results.md]
@@ -30,6 +31,9 @@ the same entry states. The service's planner has the defaults of ``tbmsim.planne
 is asserted.
 
 ``table`` writes the settings tried with ``compare --seeds validation`` as one markdown table.
+
+``families`` pairs the planner with candidate families scaled with the site's rule against
+the fixed ones, on validation runs and on the models' held-out evaluations.
 
 ``models`` tabulates the planner with each model from the model folders'
 ``planner_evaluation.json`` (``python -m trainer evaluate-planner MODEL --write``), and with
@@ -1043,6 +1047,82 @@ def models_markdown(folders: list[Path], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def families_markdown(validation: list[Path], held_out: list[Path], command: str) -> str:
+    """The candidate families scaled with the site's rule against the fixed ones of the
+    default site: validation ``compare`` runs (each file paired with its ``_scaled`` sibling)
+    and held-out evaluations (each ``planner_evaluation_fixed_families_MODEL.json`` paired with
+    that model folder's ``planner_evaluation.json``), per seed."""
+    from tbmsim.checkpoint import PlannerEvaluation, read_planner_evaluation
+
+    def families(p: dict) -> str:
+        return f"{', '.join(f'{h:g}' for h in p['horizons'])}; span " + ", ".join(
+            f"{h:g}" for h in p["span_horizons"])
+
+    lines = [
+        f"<!-- begin {SECTION}-families -->",
+        "### Candidate families scaled with the site's rule",
+        "",
+        f"Written by `{command}`. The planner's candidate families renew the cutters failing "
+        "within some strokes at mean wear, and those inside the entry's span failing within "
+        "some more. They were chosen on the default site, whose rule looks 50 strokes ahead "
+        "(25, 50, 100, 200; span 100, 300). Scaled with each site's own rule they are 0.5, 1, 2 "
+        "and 4 times its horizon (span 2 and 6 times): the same numbers on the default site, "
+        "families of a few strokes on a site whose rule looks 3 strokes ahead. Validation "
+        "first (`python bench/planner.py compare --model MODEL --seeds validation ...`, the "
+        "scaled run with `--horizons` and `--span-horizons` given), paired per seed:",
+        "",
+        "| model | seeds | fixed families | scaled families | fixed: planner - model | "
+        "scaled: planner - model | scaled - fixed (95% CI) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path in validation:
+        fixed = json.loads(path.read_text(encoding="utf-8"))
+        scaled = json.loads(path.with_name(path.stem + "_scaled.json").read_text("utf-8"))
+        rewards = {r["seed"]: r["planner"]["reward"] for r in fixed["per_seed"]}
+        gain = paired_interval(np.array(
+            [r["planner"]["reward"] - rewards[r["seed"]] for r in scaled["per_seed"]]))
+        lines.append(
+            f"| `{fixed['model']}` | {fixed['seeds'][0]}..{fixed['seeds'][1]} | "
+            f"{families(fixed['planner'])} | {families(scaled['planner'])} | "
+            f"{_ci(fixed['planner_minus_model'])} | {_ci(scaled['planner_minus_model'])} | "
+            f"{_ci(gain)} |"
+        )
+    lines += [
+        "",
+        "Held out (`python -m trainer evaluate-planner MODEL --episodes 100 --workers 2 "
+        "--write`, before the change with the fixed families, kept as "
+        "`bench/results/planner_evaluation_fixed_families_MODEL.json`, and after it), paired "
+        "per seed:",
+        "",
+        "| model | seeds | fixed: planner - model | scaled: planner - model | scaled: planner - "
+        "rule | scaled - fixed (95% CI) |",
+        "|---|---|---|---|---|---|",
+    ]
+
+    def interval(pair) -> str:
+        return f"{pair.mean:+.3f} [{pair.ci95_low:+.3f}, {pair.ci95_high:+.3f}]"
+
+    for path in held_out:
+        fixed = PlannerEvaluation.model_validate_json(path.read_text(encoding="utf-8"))
+        scaled = read_planner_evaluation(_model_folder(fixed.model_id))
+        if scaled is None or list(scaled.seeds) != list(fixed.seeds):
+            raise SystemExit(f"{path}: no evaluation of {fixed.model_id} on the same seeds")
+        if scaled.planner == fixed.planner:
+            raise SystemExit(
+                f"{path}: {fixed.model_id}'s planner_evaluation.json measured the same "
+                "families; run python -m trainer evaluate-planner for it first"
+            )
+        gain = paired_interval(np.array(scaled.planner_minus_rule.per_seed)
+                               - np.array(fixed.planner_minus_rule.per_seed))
+        lines.append(
+            f"| `{fixed.model_id}` | {fixed.seed}..{fixed.seed + fixed.episodes - 1} | "
+            f"{interval(fixed.planner_minus_model)} | {interval(scaled.planner_minus_model)} | "
+            f"{interval(scaled.planner_minus_rule)} | {_ci(gain)} |"
+        )
+    lines.append(f"<!-- end {SECTION}-families -->")
+    return "\n".join(lines) + "\n"
+
+
 def _write_report(path: Path, report: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
@@ -1113,6 +1193,13 @@ def main(argv: list[str] | None = None) -> int:
     ms.add_argument("models", nargs="*", help="model ids or folders (default: every one under "
                     "models/ with a planner_evaluation.json)")
     ms.add_argument("--doc", type=Path, default=None, help="markdown file to update")
+    fam = sub.add_parser("families", help="scaled candidate families against fixed ones")
+    fam.add_argument("--validation", default="bench/results/planner_site_validation*.json",
+                     help="glob of the fixed-family validation runs (each beside its _scaled)")
+    fam.add_argument("--held-out",
+                     default="bench/results/planner_evaluation_fixed_families_*.json",
+                     help="glob of the fixed-family held-out evaluations")
+    fam.add_argument("--doc", type=Path, default=None, help="markdown file to update")
     table = sub.add_parser("table", help="markdown table of validation runs of compare")
     table.add_argument("files", type=Path, nargs="+", help="JSON files or quoted globs")
     table.add_argument("--doc", type=Path, default=None, help="markdown file to update")
@@ -1158,6 +1245,15 @@ def main(argv: list[str] | None = None) -> int:
         text = models_markdown(folders, command)
         if args.doc is not None:
             write_section(args.doc, text, f"{SECTION}-models")
+        print(text)
+    elif args.command == "families":
+        validation = [
+            path for path in sorted(ROOT.glob(args.validation))
+            if not path.stem.endswith("_scaled")
+        ]
+        text = families_markdown(validation, sorted(ROOT.glob(args.held_out)), command)
+        if args.doc is not None:
+            write_section(args.doc, text, f"{SECTION}-families")
         print(text)
     elif args.command == "table":
         files = []

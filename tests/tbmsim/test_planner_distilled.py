@@ -3,21 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from bench_support import planner_bench
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPARE = ROOT / "bench" / "results" / "planner_compare_ground.json"
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _args(model: str, compare: Path) -> argparse.Namespace:
@@ -27,7 +20,7 @@ def _args(model: str, compare: Path) -> argparse.Namespace:
 def test_the_compare_runs_own_model_keeps_nothing_and_matches_the_run():
     """critic-plan-0 as the 'taught' model: its reward minus itself is 0 on every seed, and its
     difference from the rule is its manifest's, so the pairing reads the right rewards."""
-    bench = _bench()
+    bench = planner_bench()
     report = bench.distilled_report(_args("critic-plan-0", COMPARE), "test")
     run = json.loads(COMPARE.read_text())
     assert report["episodes"] == 100 and report["seeds"] == [2000000, 2000099]
@@ -45,7 +38,7 @@ def test_the_compare_runs_own_model_keeps_nothing_and_matches_the_run():
 
 
 def test_a_compare_run_whose_rule_rewards_differ_is_refused(tmp_path):
-    bench = _bench()
+    bench = planner_bench()
     run = json.loads(COMPARE.read_text())
     for k, row in enumerate(run["per_seed"]):
         row["rule"]["reward"] += 0.01 * (k % 3)  # not the rule the trainer evaluated

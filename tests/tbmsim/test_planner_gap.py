@@ -2,23 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
+from bench_support import planner_bench
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_fraction_is_the_ratio_of_paired_means_with_intervals_around_it():
-    bench = _bench()
+    bench = planner_bench()
     rng = np.random.default_rng(0)
     rule = 988 + rng.normal(0, 2, size=20)
     oracle = rule + 0.8 + rng.normal(0, 0.2, size=20)
@@ -41,7 +32,7 @@ def test_the_fraction_is_the_ratio_of_paired_means_with_intervals_around_it():
 def test_gap_report_uses_every_oracle_seed_and_the_first_ones_apart(tmp_path):
     import json
 
-    bench = _bench()
+    bench = planner_bench()
     rng = np.random.default_rng(1)
     seeds = list(range(100, 106))
     rule = 988 + rng.normal(0, 2, size=len(seeds))
