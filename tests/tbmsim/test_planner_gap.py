@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 from bench_support import planner_bench
-
 
 
 def test_the_fraction_is_the_ratio_of_paired_means_with_intervals_around_it():
