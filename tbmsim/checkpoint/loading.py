@@ -319,6 +319,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     except ValueError as err:
         raise CheckpointError(f"{manifest_path}: site_rules: {err}") from None
     checkpoint.observer  # noqa: B018 - built now, for the same reason
+    checkpoint.site_sha256  # noqa: B018 - the planner's measurement is matched by it
     return checkpoint
 
 

@@ -225,3 +225,15 @@ def test_an_evaluation_of_one_model_is_not_stored_with_another(measured, models_
     with pytest.raises(TrainerError, match="is of model small-idle"):
         store_planner_evaluation(load_checkpoint(folder), evaluation)
     assert not (folder / PLANNER_EVALUATION_FILE).exists()
+
+
+def test_a_reload_picks_up_a_new_measurement(make_client, models_dir, measured, tmp_path):
+    root = tmp_path / "models"
+    root.mkdir()
+    shutil.copytree(models_dir / MODEL, root / MODEL)
+    (root / "DEFAULT").write_text(MODEL, encoding="utf-8")
+    client = make_client(models_dir=root)
+    assert _post(client, OVERRULED[0])["planner"]["held_out"] is None
+    shutil.copy(measured / MODEL / PLANNER_EVALUATION_FILE, root / MODEL)
+    assert client.post("/models/reload").status_code == 200
+    assert _post(client, OVERRULED[0])["planner"]["held_out"]["episodes"] == 2
