@@ -102,11 +102,6 @@ def _model_folder(model: str) -> Path:
     return folder
 
 
-def _baseline(checkpoint: Checkpoint):
-    """The rule the service compares the model with (and the planner continues with)."""
-    return planner_rule(checkpoint)
-
-
 def _ci(p: dict) -> str:
     return f"{p['mean']:+.3f} [{p['low']:+.3f}, {p['high']:+.3f}]"
 
@@ -129,7 +124,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
     base = SEED_BASES[args.seeds]
     seeds = list(range(base + args.offset, base + args.offset + args.episodes))
     checkpoint = load_checkpoint(_model_folder(args.model))
-    rule = _baseline(checkpoint)
+    rule = planner_rule(checkpoint)
     planner = build_planner(checkpoint, settings)
     start = time.perf_counter()
 
@@ -318,7 +313,7 @@ def write_section(path: Path, text: str, section: str = SECTION) -> None:
 def _rule_states(checkpoint: Checkpoint, count: int) -> tuple[list, list, list]:
     """Entry states, the state one stroke before each, and states with no cutter at 0, from
     rule episodes on validation seeds."""
-    rule = _baseline(checkpoint)
+    rule = planner_rule(checkpoint)
     env = CutterChangingEnv(config=checkpoint.site_config)
     entry, before, healthy = [], [], []
     seed = VALIDATION_SEED_BASE
@@ -393,7 +388,7 @@ def latency(args: argparse.Namespace, command: str) -> dict:
     torch.set_num_threads(1)  # as the service (TBM_TORCH_THREADS=1)
     checkpoint = load_checkpoint(_model_folder(args.model))
     entry, before, healthy = _rule_states(checkpoint, args.states)
-    rule = _baseline(checkpoint)
+    rule = planner_rule(checkpoint)
     planner = RolloutPlanner(rule, checkpoint.site_config)
     planner.decide(np.asarray(entry[0]))
     decide = []

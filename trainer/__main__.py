@@ -366,10 +366,6 @@ def _run_evaluate_planner(args: argparse.Namespace, argv: list[str]) -> int:
         planner_table,
         store_planner_evaluation,
     )
-    from trainer.training import TrainerError
-
-    if args.episodes < 2:
-        raise TrainerError(f"--episodes: at least 2 for a paired interval, got {args.episodes}")
     checkpoint = resolve_model(args.model)
     seed = TEST_SEED_BASE if args.seed is None else args.seed
 

@@ -36,7 +36,7 @@ from tbmsim.checkpoint import (
 from tbmsim.checkpoint.summary import PlannerDecisionTimes
 from tbmsim.config import site_digest
 from tbmsim.env import CutterChangingEnv
-from tbmsim.evaluation import TEST_SEED_BASE, paired_interval, run_episode
+from tbmsim.evaluation import TEST_SEED_BASE, run_episode
 from tbmsim.planner import PlannerPolicy, RolloutPlanner
 from tbmsim.policies import UrgencyRule, best_rule
 from trainer.training import TrainerError
@@ -166,18 +166,6 @@ def play_seeds(
     return rows
 
 
-def _paired(differences: np.ndarray, versus: str) -> PairedDifference:
-    p = paired_interval(differences)
-    return PairedDifference(
-        versus=versus,
-        mean=p["mean"],
-        ci95_low=None if np.isnan(p["low"]) else p["low"],
-        ci95_high=None if np.isnan(p["high"]) else p["high"],
-        n=p["n"],
-        per_seed=[float(d) for d in differences],
-    )
-
-
 def evaluate_planner(
     checkpoint: Checkpoint,
     episodes: int = 100,
@@ -208,9 +196,9 @@ def evaluate_planner(
         mean_reward={k: float(v.mean()) for k, v in reward.items()},
         entries_per_episode={k: float(np.mean([r[k]["entries"] for r in rows])) for k in KINDS},
         replaced_per_episode={k: float(np.mean([r[k]["replaced"] for r in rows])) for k in KINDS},
-        planner_minus_rule=_paired(reward["planner"] - reward["rule"], rule),
-        planner_minus_model=_paired(reward["planner"] - reward["model"], model_name),
-        model_minus_rule=_paired(reward["model"] - reward["rule"], rule),
+        planner_minus_rule=PairedDifference.of(reward["planner"] - reward["rule"], rule),
+        planner_minus_model=PairedDifference.of(reward["planner"] - reward["model"], model_name),
+        model_minus_rule=PairedDifference.of(reward["model"] - reward["rule"], rule),
         decisions=int(sum(r["planner"]["decisions"] for r in rows)),
         overruled=int(sum(r["planner"]["overruled"] for r in rows)),
         decision_seconds=None if len(seconds) == 0 else PlannerDecisionTimes(

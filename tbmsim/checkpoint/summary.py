@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from tbmsim.checkpoint.features import RuleSpec
-from tbmsim.evaluation import EvaluationResult, paired_difference
+from tbmsim.evaluation import EvaluationResult, paired_interval
 
 __all__ = [
     "AgentValidation",
@@ -182,10 +182,17 @@ class PairedDifference(_Summary):
 
     @classmethod
     def between(cls, model: EvaluationResult, rule: EvaluationResult) -> PairedDifference:
-        paired = paired_difference(model, rule)
+        if model.seeds != rule.seeds:
+            raise ValueError("a paired comparison needs the same seeds on both sides")
         differences = np.asarray(model.episode_reward) - np.asarray(rule.episode_reward)
+        return cls.of(differences, rule.policy)
+
+    @classmethod
+    def of(cls, differences: np.ndarray | list[float], versus: str) -> PairedDifference:
+        """From the per-seed differences themselves (in seed order)."""
+        paired = paired_interval(differences)
         return cls(
-            versus=rule.policy,
+            versus=versus,
             mean=paired["mean"],
             ci95_low=None if math.isnan(paired["low"]) else paired["low"],
             ci95_high=None if math.isnan(paired["high"]) else paired["high"],
