@@ -15,7 +15,8 @@ const state = {
   blocky: [],
   rec: null, // the recommendation the feedback will refer to
   decisionId: null, // the decision in force on it: a new one is sent as its correction
-  modelTargets: [],
+  modelTargets: [], // the answer's plan: the model's, or the planner's at an entry with it
+  advisedBy: "model", // whose plan that is, in the buttons' words
   ruleTargets: [],
   targets: [],
   after: null, // life after the operator's plan, from the last what-if
@@ -143,8 +144,9 @@ function redraw() {
   const edited = !same(state.targets, state.modelTargets);
   $("accept-btn").disabled = edited;
   $("modified-btn").disabled = !edited;
+  const whose = state.advisedBy;
   $("feedback-hint").textContent = edited
-    ? "Your plan differs from the model's: submit it, or go back to the model's plan to accept."
+    ? `Your plan differs from the ${whose}'s: submit it, or go back to the ${whose}'s plan to accept.`
     : "Change the plan on the drawing to submit your own.";
   renderPanel();
 }
@@ -255,6 +257,13 @@ function showRecommendation(rec, model, life, blocky) {
   state.selected = -1;
   state.after = rec.cutter_life_after || null;
   state.showAfter = false;
+  // With the planner at an entry the answer's plan is the planner's, not the model's.
+  state.advisedBy = rec.recommended_source === "planner" ? "planner" : "model";
+  $("advised-label").textContent = `${capitalized(state.advisedBy)}'s plan`;
+  $("accept-btn").textContent = `Accept ${state.advisedBy}'s plan`;
+  $("reset-plan-btn").textContent = `${capitalized(state.advisedBy)}'s plan`;
+  $("values-label").textContent = `Critic's values: ${state.advisedBy} / rule / nothing`;
+  $("downtime-label").textContent = `Stop: ${state.advisedBy}'s plan / rule's plan`;
 
   const when = new Date(rec.created_at).toLocaleString();
   const where = rec.tbm_id ? `TBM ${rec.tbm_id}` : "no TBM id";
@@ -280,10 +289,14 @@ function showRecommendation(rec, model, life, blocky) {
   $("downtime").textContent = priced ? `${stop(rec)} / ${stop(rec.baseline)}` : "";
   const advisesRule = rec.recommended_source === "baseline";
   $("advice-note").hidden = !advisesRule;
-  $("advice-note").textContent = advisesRule
-    ? "The service advises the rule-based plan here (the model's plan is unsafe or scores below it): see the warnings."
-    : "";
+  const planned = Boolean(rec.planner && rec.planner.entry);
+  $("advice-note").textContent = !advisesRule
+    ? ""
+    : planned
+      ? "The service advises the rule-based plan here (the planner's plan is unsafe, or the planner scored below the rule on held-out episodes): see the warnings."
+      : "The service advises the rule-based plan here (the model's plan is unsafe or scores below it): see the warnings.";
   showHeldOut(model);
+  showPlanner(rec);
   $("feedback-status").hidden = true;
   $("result").hidden = false;
   redraw();
@@ -318,6 +331,64 @@ function showHeldOut(model) {
   line.textContent = text;
 }
 
+function capitalized(word) {
+  return word.charAt(0).toUpperCase() + word.slice(1);
+}
+
+function signedInterval(paired) {
+  const sign = (v) => (v >= 0 ? "+" : "") + v.toFixed(2);
+  const interval =
+    typeof paired.ci95_low === "number" && typeof paired.ci95_high === "number"
+      ? ` [${sign(paired.ci95_low)}, ${sign(paired.ci95_high)}]`
+      : "";
+  return `${sign(paired.mean)}${interval}`;
+}
+
+// What the rollout planner did for this answer (`"planner": "rollout"`), and how it did with
+// this model on held-out episodes (planner_evaluation.json): the service advises by the latter.
+function showPlanner(rec) {
+  const note = $("planner-note");
+  const report = rec.planner || null;
+  note.classList.remove("warn");
+  note.hidden = !report;
+  if (!report) {
+    note.textContent = "";
+    return;
+  }
+  let text;
+  if (!report.entry) {
+    text = "Rollout planner: no cutter is at 0, so there is no entry to plan and the model's plan stands.";
+  } else {
+    const chosen = report.overrules_rule
+      ? `chose "${report.chosen}" over the rule's own plan`
+      : "kept the rule's own plan";
+    const settings = report.settings || {};
+    text =
+      `Rollout planner: ${chosen}, of ${report.candidates.length} candidate plans scored on ` +
+      `${settings.futures} sampled futures of ${settings.horizon} strokes ` +
+      `(${Math.round(report.seconds * 1000)} ms).`;
+    if (rec.recommended_source !== "planner") {
+      text += " The plan shown is not the planner's: see the warnings.";
+    }
+  }
+  const held = report.held_out;
+  if (held) {
+    text +=
+      ` With this model on ${held.episodes} held-out episodes, per episode: planner minus best ` +
+      `rule ${signedInterval(held.planner_minus_rule)}, planner minus model ` +
+      `${signedInterval(held.planner_minus_model)}.`;
+    if (held.planner_minus_rule.mean < 0 || held.planner_minus_model.mean < 0) {
+      note.classList.add("warn");
+    }
+  } else {
+    text +=
+      " It has not been measured with this model on held-out episodes " +
+      `(python -m trainer evaluate-planner ${rec.model.id} --write).`;
+    note.classList.add("warn");
+  }
+  note.textContent = text;
+}
+
 async function recommend(ev) {
   ev.preventDefault();
   clearError();
@@ -342,6 +413,7 @@ async function recommend(ev) {
     return;
   }
   const body = { cutter_life: life, blocky_broken: blocky, model: model.id };
+  if ($("use-planner").checked) body.planner = "rollout";
   const tbm = $("tbm-id").value.trim();
   if (tbm) body.tbm_id = tbm;
   const stroke = $("stroke").value.trim();
