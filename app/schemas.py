@@ -181,6 +181,14 @@ class RecommendRequest(_Body):
         "`planner` saying why); elsewhere the model answers as without it. Default: the model "
         "alone.",
     )
+    strokes_left: Annotated[int, Field(ge=1, le=10**9), Number] | None = Field(
+        None,
+        description="Strokes left to the end of the drive (breakthrough), this one included, "
+        "where the site knows it; read by the planner only. A drive that ends within the "
+        "planner's horizon cuts its futures at the end, and the life cutters have left then "
+        "is worth nothing, so it renews no cutter for strokes that will never be bored. "
+        "Default: the drive goes on.",
+    )
 
     @field_validator("blocky_broken")
     @classmethod
@@ -299,6 +307,10 @@ class PlannerReport(BaseModel):
     settings: dict[str, float | int | str | list[float]] = Field(
         description="futures, horizon, seed, terminal_price, margin_se, the rule it continues "
         "with and the candidate families' horizons and levels."
+    )
+    strokes_left: int | None = Field(
+        description="The request's strokes left to the end of the drive, as the planner read "
+        "it (null: the drive goes on)."
     )
     seconds: float = Field(description="Time the planner took for this state.")
     held_out: PlannerHeldOut | None = Field(

@@ -138,7 +138,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
 
     rows = play_seeds(
         _model_folder(args.model), seeds, settings, args.workers, args.offer_model,
-        progress,
+        progress, drive_end=args.drive_end,
     )
     wall = time.perf_counter() - start
     reward = {k: np.array([r[k]["reward"] for r in rows]) for k in ("rule", "model", "planner")}
@@ -158,7 +158,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "seeds": [seeds[0], seeds[-1]],
         "seed_range": args.seeds,
         "episodes": len(seeds),
-        "planner": {**planner.describe(), "offer_model": bool(args.offer_model)},
+        "planner": {**planner.describe(), "offer_model": bool(args.offer_model),
+                    "drive_end": bool(args.drive_end)},
         "workers": args.workers,
         "wall_seconds": wall,
         "mean": {k: float(v.mean()) for k, v in reward.items()},
@@ -567,7 +568,8 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
 def _planner_label(p: dict) -> str:
     return (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
             f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
-            f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}")
+            f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}"
+            f"{', told the drive end (strokes_left)' if p.get('drive_end') else ''}")
 
 
 def _default_policy(policies: list[dict]) -> dict:
@@ -580,7 +582,8 @@ def _default_policy(policies: list[dict]) -> dict:
                 DEFAULT_FUTURES, DEFAULT_HORIZON, DEFAULT_TERMINAL_PRICE, DEFAULT_MARGIN_SE,
                 DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and (
                 p["horizons"], p["span_horizons"], p["life_levels"], p.get("fills", [])
-        ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []):
+        ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []) and not p.get(
+                "drive_end"):
             return e
     return policies[-1]
 
@@ -765,7 +768,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             f"{'on' if p.get('ground') else 'off'} | {'rich' if rich > 7 else 'default'} "
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
-            f"{_continuation_words(p) or 'the rule'} | "
+            f"{_continuation_words(p) or 'the rule'}"
+            f"{'; told the drive end' if p.get('drive_end') else ''} | "
             f"{_ci(r['planner_minus_rule'])} | {versus} | {versus_ground} | "
             f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
         )
@@ -1148,6 +1152,8 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--critic-entries", type=int, default=DEFAULT_CRITIC_ENTRIES,
                    help="rollout entries after the first stroke decided by the model's "
                         "candidate critic instead of the rule (0: the rule's alone)")
+    c.add_argument("--drive-end", action="store_true",
+                   help="tell the planner the strokes left to the episode's end (strokes_left)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
     c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
     c.add_argument("--life-levels", type=_floats, default=None, help="e.g. 0.5")

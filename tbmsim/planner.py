@@ -232,6 +232,7 @@ class RolloutPlanner:
         rule_plan: Plan | None = None,
         extra: Sequence[tuple[str, Plan]] = (),
         previous: np.ndarray | None = None,
+        strokes_left: int | None = None,
     ) -> PlannerDecision | None:
         """The plan for an entry state with every candidate's advantage; None where no cutter is
         at 0 (nothing to decide). ``rule_plan``: the rule's plan for ``life`` when the caller
@@ -239,12 +240,21 @@ class RolloutPlanner:
         scored by their replacements together with the cutters at 0 (moves are dropped), and
         left out where they equal an earlier candidate; ``previous``: the life one stroke
         before (the last observation), from which a planner with ``ground`` reads the ground
-        being bored (:func:`tbmsim.rollout.last_rotations`) and starts its futures there."""
+        being bored (:func:`tbmsim.rollout.last_rotations`) and starts its futures there;
+        ``strokes_left``: the strokes left to the end of the drive, this one included, where the
+        caller knows it. A drive that ends within the horizon cuts the futures at its end, and
+        the life left then is worth nothing (no terminal credit): a cutter renewed for strokes
+        the drive will never bore is money spent for nothing."""
         life = np.asarray(life, dtype=np.float64)
         if life.shape != (self.config.n_cutters,):
             raise ValueError(f"life must have {self.config.n_cutters} values")
+        if strokes_left is not None and strokes_left < 1:
+            raise ValueError(f"strokes_left must be at least 1, got {strokes_left}")
         if life.min() > 0.0:
             return None
+        horizon, terminal_price = self.horizon, self.terminal_price
+        if strokes_left is not None and strokes_left < horizon:
+            horizon, terminal_price = int(strokes_left), 0.0
         if rule_plan is None:
             rule_plan = self.rule(life)
         candidates = candidate_plans(
@@ -268,7 +278,7 @@ class RolloutPlanner:
         if self.ground:
             rotations = last_rotations(self.config, previous, life)
         futures = sample_futures(
-            self.config, futures_rng(self.seed, life), self.futures, self.horizon, rotations
+            self.config, futures_rng(self.seed, life), self.futures, horizon, rotations
         )
         returns = urgency_rollout_returns(
             life,
@@ -277,7 +287,7 @@ class RolloutPlanner:
             self._params,
             self.wear,
             self.config,
-            self.terminal_price,
+            terminal_price,
             self._continuation,
             self.critic_entries,
         )
@@ -325,12 +335,18 @@ class PlannerPolicy:
         name: str | None = None,
         *,
         offer_elsewhere: bool = False,
+        drive_end: bool = False,
     ) -> None:
         """``offer_elsewhere``: at an entry, ``elsewhere``'s own plan is one more candidate
-        (named "model"), as the service offers the model's plan."""
+        (named "model"), as the service offers the model's plan. ``drive_end``: the planner is
+        told the strokes left to the episode's end (``strokes_per_episode`` of the site, counted
+        from ``reset``), as the service's planner is by a request's ``strokes_left``; the end of
+        a drive is known in advance, not foresight."""
         self.planner = planner
         self.elsewhere = elsewhere
         self.offer_elsewhere = bool(offer_elsewhere)
+        self.drive_end = bool(drive_end)
+        self._stroke = 0
         self.name = name or planner.name
         self.decisions = 0
         self.overruled = 0
@@ -339,6 +355,7 @@ class PlannerPolicy:
 
     def reset(self) -> None:
         self._previous = None
+        self._stroke = 0
         reset = getattr(self.elsewhere, "reset", None)
         if reset is not None:
             reset()
@@ -347,6 +364,8 @@ class PlannerPolicy:
         start = time.perf_counter()
         previous = self._previous
         self._previous = np.array(observation, dtype=np.float64)
+        stroke = self._stroke
+        self._stroke += 1
         if np.min(observation) > 0.0:
             return self.elsewhere(observation)
         extra: tuple[tuple[str, Plan], ...] = ()
@@ -355,7 +374,12 @@ class PlannerPolicy:
             if not isinstance(own, Plan):
                 own = decode(np.asarray(own), self.planner.config.n_cutters)
             extra = (("model", own),)
-        decision = self.planner.decide(observation, extra=extra, previous=previous)
+        strokes_left = None
+        if self.drive_end:
+            strokes_left = max(1, self.planner.config.strokes_per_episode - stroke)
+        decision = self.planner.decide(
+            observation, extra=extra, previous=previous, strokes_left=strokes_left
+        )
         assert decision is not None  # a cutter is at 0
         self.seconds.append(time.perf_counter() - start)
         self.decisions += 1

@@ -83,7 +83,7 @@ def build_planner(checkpoint: Checkpoint, settings: dict) -> RolloutPlanner:
 _WORKER: dict = {}
 
 
-def _init_worker(folder: str, settings: dict, offer_model: bool) -> None:
+def _init_worker(folder: str, settings: dict, offer_model: bool, drive_end: bool = False) -> None:
     import torch
 
     torch.set_num_threads(1)
@@ -94,6 +94,7 @@ def _init_worker(folder: str, settings: dict, offer_model: bool) -> None:
         planner=build_planner(checkpoint, settings),
         env=CutterChangingEnv(config=checkpoint.site_config),
         offer_model=offer_model,
+        drive_end=drive_end,
     )
 
 
@@ -114,7 +115,10 @@ def _play_seed(seed: int) -> dict:
     rule = run_episode(w["rule"], env, seed)
     model = run_episode(CheckpointPolicy(w["checkpoint"]), env, seed)
     policy = PlannerPolicy(
-        w["planner"], CheckpointPolicy(w["checkpoint"]), offer_elsewhere=w["offer_model"]
+        w["planner"],
+        CheckpointPolicy(w["checkpoint"]),
+        offer_elsewhere=w["offer_model"],
+        drive_end=w["drive_end"],
     )
     start = time.perf_counter()
     planned = run_episode(policy, env, seed)
@@ -140,16 +144,18 @@ def play_seeds(
     workers: int = 1,
     offer_model: bool = False,
     on_row: Callable[[dict], None] | None = None,
+    drive_end: bool = False,
 ) -> list[dict]:
     """Each seed's episode played by the rule, the model and the planner policy, in seed order,
     with ``workers`` processes (1: in this process). Per seed: each one's reward, entries,
     cutters replaced and bearing failures, and the planner's decisions, overrules and seconds
-    per decision."""
+    per decision. ``drive_end``: the planner is told the strokes left to the episode's end
+    (``tbmsim.planner.PlannerPolicy``), as a request's ``strokes_left`` tells the service's."""
     settings = dict(settings or {})
     seeds = list(seeds)
     rows = []
     if workers <= 1:
-        _init_worker(str(folder), settings, offer_model)
+        _init_worker(str(folder), settings, offer_model, drive_end)
         for seed in seeds:
             rows.append(_play_seed(seed))
             if on_row is not None:
@@ -157,7 +163,9 @@ def play_seeds(
         return rows
     context = multiprocessing.get_context("spawn")
     with context.Pool(
-        workers, initializer=_init_worker, initargs=(str(folder), settings, offer_model)
+        workers,
+        initializer=_init_worker,
+        initargs=(str(folder), settings, offer_model, drive_end),
     ) as pool:
         for row in pool.imap(_play_seed, seeds):
             rows.append(row)

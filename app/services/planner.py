@@ -52,6 +52,7 @@ class Planned:
     seconds: float
     settings: dict
     held_out: PlannerEvaluation | None = None
+    strokes_left: int | None = None
 
 
 def planner_held_out(
@@ -140,19 +141,23 @@ def planned_advice(
     blocky_broken: Sequence[int],
     previous_after: np.ndarray | None,
     ground_previous: np.ndarray | None = None,
+    strokes_left: int | None = None,
 ) -> tuple[Advice, Planned]:
     """The advisor's ``advice`` with the planner's plan put in at an entry state; unchanged,
     with a report that nothing was planned, elsewhere. ``previous_after``: what the model
     observes of the last stroke (as the advisor got it); ``ground_previous``: the life after the
-    stroke just before this one, which a planner with ``ground`` reads the ground from."""
+    stroke just before this one, which a planner with ``ground`` reads the ground from;
+    ``strokes_left``: the strokes left to the end of the drive, where the request gives it."""
     settings = planner.describe()
     held_out = planner_held_out(checkpoint, planner, settings)
     if life.min() > 0.0:
-        return advice, Planned(False, None, None, 0.0, settings, held_out)
+        return advice, Planned(False, None, None, 0.0, settings, held_out, strokes_left)
     start = time.perf_counter()
     # The stored life after the last stroke's plan: a planner with ``ground`` reads from its
     # wear the ground being bored (tbmsim.rollout.last_rotations); ignored otherwise.
-    decision = planner.decide(life, advice.baseline.plan, previous=ground_previous)
+    decision = planner.decide(
+        life, advice.baseline.plan, previous=ground_previous, strokes_left=strokes_left
+    )
     assert decision is not None  # a cutter is at 0
     seconds = time.perf_counter() - start
     config = checkpoint.site_config
@@ -169,7 +174,9 @@ def planned_advice(
             f"{held_out_words(held_out, 'model')}; the model's advice is given, as without "
             f"the planner (its plan: {decision.name})",
         ])
-        return kept, Planned(True, decision, model_plan, seconds, settings, held_out)
+        return kept, Planned(
+            True, decision, model_plan, seconds, settings, held_out, strokes_left
+        )
     scored = score_plan(life, decision.plan, blocky_broken, config)
     warnings = list(scored.warnings)
     if decision.plan != model_plan:
@@ -212,7 +219,9 @@ def planned_advice(
         recommended_source=source,
         values=values,
     )
-    return planned, Planned(True, decision, model_plan, seconds, settings, held_out)
+    return planned, Planned(
+        True, decision, model_plan, seconds, settings, held_out, strokes_left
+    )
 
 
 def _held_out_report(evaluation: PlannerEvaluation | None) -> dict | None:
@@ -247,6 +256,7 @@ def report_of(planned: Planned) -> dict:
             "model_move": None,
             "candidates": [],
             "settings": planned.settings,
+            "strokes_left": planned.strokes_left,
             "seconds": 0.0,
             "held_out": held_out,
         }
@@ -268,6 +278,7 @@ def report_of(planned: Planned) -> dict:
             for c in decision.candidates
         ],
         "settings": planned.settings,
+        "strokes_left": planned.strokes_left,
         "seconds": planned.seconds,
         "held_out": held_out,
     }

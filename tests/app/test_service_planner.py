@@ -144,3 +144,37 @@ def test_with_a_stored_previous_stroke_the_planner_reads_the_ground(client):
     assert [c["advantage"] for c in gap["planner"]["candidates"]] == [
         c["advantage"] for c in fresh["planner"]["candidates"]
     ]
+
+
+def test_at_the_end_of_the_drive_the_planner_renews_only_what_the_last_strokes_need(client):
+    """``strokes_left`` (docs/service.md, "The planner"): a drive that ends within the horizon
+    cuts the futures at its end, and life left at breakthrough is worth nothing."""
+    going_on = _post(client, ENTRY, planner="rollout")
+    last = _post(client, ENTRY, planner="rollout", strokes_left=1)
+    assert going_on["planner"]["strokes_left"] is None
+    assert last["planner"]["strokes_left"] == 1
+    # One stroke left: renewing a cutter that still has life costs its replacement and buys
+    # nothing, so the plan renews the two cutters at 0 and no other.
+    assert set(going_on["replace"]) > {7, 30}
+    assert last["replace"] == [7, 30]
+    assert last["planner"]["chosen"] == "broken"
+    # A drive that ends beyond the horizon plans as one that goes on.
+    far = _post(client, ENTRY, planner="rollout", strokes_left=10**6)
+    assert far["replace"] == going_on["replace"]
+    assert far["planner"]["candidates"] == going_on["planner"]["candidates"]
+    # Without the planner the field changes nothing.
+    plain = _post(client, ENTRY)
+    alone = _post(client, ENTRY, strokes_left=1)
+    assert {k: v for k, v in alone.items() if k not in VOLATILE} == {
+        k: v for k, v in plain.items() if k not in VOLATILE
+    }
+
+
+@pytest.mark.parametrize("value", [0, -3, 10**9 + 1, 2.5, "ten", True])
+def test_a_bad_strokes_left_is_a_422_naming_the_field(client, value):
+    response = client.post(
+        "/recommend", json={"cutter_life": ENTRY, "planner": "rollout", "strokes_left": value}
+    )
+    assert response.status_code == 422
+    locs = [error["loc"] for error in response.json()["detail"]]
+    assert ["body", "strokes_left"] in locs

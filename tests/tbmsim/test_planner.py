@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from entry_support import entry_states
 
-from tbmsim.actions import Plan
+from tbmsim.actions import Plan, encode
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import VALIDATION_SEED_BASE, evaluate
@@ -139,3 +139,42 @@ def test_on_a_tiny_site_the_planner_is_at_least_as_good_as_the_rule():
     planned = evaluate(planner, TINY, episodes=episodes, seed=VALIDATION_SEED_BASE)
     assert planner.decisions > episodes
     assert planned.reward.mean >= base.reward.mean
+
+
+def test_the_drive_end_cuts_the_futures_and_the_policy_counts_the_strokes_left():
+    config = SiteConfig()
+    rule = best_rule(config=config)
+    planner = RolloutPlanner(rule, config, futures=64)
+    life = entry_states(config, rule, 1, seed=3)[0]
+    going_on = planner.decide(life)
+    # Beyond the horizon the drive's end changes nothing; within it the futures are cut there.
+    assert planner.decide(life, strokes_left=planner.horizon) == going_on
+    last = planner.decide(life, strokes_left=1)
+    assert last is not None and last.plan.replace == tuple(np.flatnonzero(life <= 0.0))
+    with pytest.raises(ValueError, match="strokes_left"):
+        planner.decide(life, strokes_left=0)
+
+    seen: list[int | None] = []
+
+    class Recording(RolloutPlanner):
+        def decide(self, life, rule_plan=None, extra=(), previous=None, strokes_left=None):
+            seen.append(strokes_left)
+            return super().decide(life, rule_plan, extra, previous, strokes_left)
+
+    site = TINY
+    tiny = Recording(_tiny_rule(), site, futures=16, horizon=20)
+    for drive_end, expected in ((False, None), (True, "counted")):
+        seen.clear()
+        policy = PlannerPolicy(tiny, tiny.rule, drive_end=drive_end)
+        env = CutterChangingEnv(config=site)
+        for seed in (0, 1):  # reset starts the count again
+            policy.reset()
+            observation, _ = env.reset(seed=seed)
+            strokes_left = []
+            for stroke in range(site.strokes_per_episode):
+                if observation.min() <= 0.0:
+                    strokes_left.append(site.strokes_per_episode - stroke)
+                observation, *_ = env.step(encode(policy(observation), site.n_cutters))
+            recorded, seen[:] = seen[:], []
+            assert len(recorded) == len(strokes_left) > 0
+            assert recorded == (strokes_left if expected else [None] * len(strokes_left))

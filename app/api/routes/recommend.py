@@ -238,9 +238,10 @@ async def _ledger(
 async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> Any:
     advisor = services.advisor
     request = body.model_dump(mode="json")
-    if request.get("planner") is None:
-        # Stored as before the option existed, so a retry of an older stroke still matches.
-        del request["planner"]
+    for optional in ("planner", "strokes_left"):
+        if request.get(optional) is None:
+            # Stored as before the option existed, so a retry of an older stroke still matches.
+            del request[optional]
     keyed = body.tbm_id is not None and body.stroke is not None
     # Before the model is resolved: a retry gets its stored answer even when the models served
     # have changed since.
@@ -300,6 +301,7 @@ async def recommend(body: RecommendRequest, services: RecommendServicesDep) -> A
             body.blocky_broken,
             previous,
             ground_previous,
+            body.strokes_left,
         )
         advice, planned = plan_it() if life.min() > 0.0 else await run_in_threadpool(plan_it)
     q_value = advice.q_value
