@@ -48,6 +48,16 @@ def _signed(paired) -> str:
     return f"{sign(paired.mean)} [{sign(paired.ci95_low)}, {sign(paired.ci95_high)}]"
 
 
+def _drawn_replacements(page) -> list[int]:
+    return sorted(
+        page.eval_on_selector_all(
+            "g.cutter",
+            "cutters => cutters.filter((c) => c.querySelector('.replace-ring'))"
+            ".map((c) => Number(c.dataset.index))",
+        )
+    )
+
+
 def _click_recommend(page) -> None:
     """Recommend, and wait for the new answer (its meta line cleared first: two answers of one
     model within a second read the same)."""
@@ -86,13 +96,7 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
     assert report["entry"] is True
 
     # The planner's plan is what the page draws and offers to accept.
-    drawn = sorted(
-        page.eval_on_selector_all(
-            "g.cutter",
-            "cutters => cutters.filter((c) => c.querySelector('.replace-ring'))"
-            ".map((c) => Number(c.dataset.index))",
-        )
-    )
+    drawn = _drawn_replacements(page)
     assert drawn == sorted(replace)
     assert 9 in drawn
     source = answer["recommended_source"]
@@ -127,6 +131,29 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
     assert [(decision, json.loads(performed)) for decision, performed in rows] == [
         ("accepted", None)
     ]
+
+    # One stroke left to breakthrough: the planner renews the cutter at 0 and no other.
+    page.fill("#strokes-left", "1")
+    note = _recommend(page, "fixed", ENTRY)
+    assert "1 stroke left to breakthrough" in note
+    assert _drawn_replacements(page) == [9]
+    request = json.loads(
+        sqlite3.connect(database).execute(
+            "SELECT request FROM recommendations ORDER BY created_at DESC LIMIT 1"
+        ).fetchone()[0]
+    )
+    assert request["strokes_left"] == 1
+    # 0 strokes left is no drive: the field refuses it and nothing is sent.
+    stored = sqlite3.connect(database).execute("SELECT count(*) FROM recommendations").fetchone()
+    page.fill("#strokes-left", "0")
+    assert page.evaluate("document.querySelector('#strokes-left').validity.valid") is False
+    page.click("#recommend-btn")
+    page.wait_for_timeout(300)
+    assert (
+        sqlite3.connect(database).execute("SELECT count(*) FROM recommendations").fetchone()
+        == stored
+    )
+    page.fill("#strokes-left", "")
 
     # No cutter at 0: nothing to plan, and the model's plan stands.
     note = _recommend(page, "fixed", NO_ENTRY)

@@ -366,7 +366,11 @@ function showPlanner(rec) {
     text =
       `Rollout planner: ${chosen}, of ${report.candidates.length} candidate plans scored on ` +
       `${settings.futures} sampled futures of ${settings.horizon} strokes ` +
-      `(${Math.round(report.seconds * 1000)} ms).`;
+      `(${Math.round(report.seconds * 1000)} ms` +
+      (typeof report.strokes_left === "number"
+        ? `; ${report.strokes_left} stroke${report.strokes_left === 1 ? "" : "s"} left to breakthrough`
+        : "") +
+      ").";
     if (rec.recommended_source !== "planner") {
       text += " The plan shown is not the planner's: see the warnings.";
     }
@@ -414,6 +418,16 @@ async function recommend(ev) {
   }
   const body = { cutter_life: life, blocky_broken: blocky, model: model.id };
   if ($("use-planner").checked) body.planner = "rollout";
+  // Read by the planner only: near breakthrough it renews no cutter for strokes never bored.
+  const left = $("strokes-left").value.trim();
+  if (left) {
+    const l = Number(left);
+    if (!Number.isInteger(l) || l < 1) {
+      showError(`Strokes left "${left}" is not a whole number of 1 or more.`);
+      return;
+    }
+    body.strokes_left = l;
+  }
   const tbm = $("tbm-id").value.trim();
   if (tbm) body.tbm_id = tbm;
   const stroke = $("stroke").value.trim();
