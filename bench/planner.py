@@ -117,6 +117,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
     settings["ground"] = bool(args.ground)
     if args.critic_entries:
         settings["critic_entries"] = args.critic_entries
+    if args.end_horizon is not None:
+        settings["end_horizon"] = args.end_horizon
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -159,7 +161,7 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "seed_range": args.seeds,
         "episodes": len(seeds),
         "planner": {**planner.describe(), "offer_model": bool(args.offer_model),
-                    "drive_end": bool(args.drive_end)},
+                    "drive_end": bool(args.drive_end), "end_horizon": planner.end_horizon},
         "workers": args.workers,
         "wall_seconds": wall,
         "mean": {k: float(v.mean()) for k, v in reward.items()},
@@ -569,7 +571,17 @@ def _planner_label(p: dict) -> str:
     return (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
             f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
             f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}"
-            f"{', told the drive end (strokes_left)' if p.get('drive_end') else ''}")
+            f"{_drive_end_words(p, ', ')}")
+
+
+def _drive_end_words(p: dict, before: str) -> str:
+    """Whether the planner was told the strokes left to each episode's end ("" where not), and
+    within how many strokes of it the futures run to the end, where not the horizon."""
+    if not p.get("drive_end"):
+        return ""
+    end = p.get("end_horizon", p["horizon"])
+    within = "" if end == p["horizon"] else f", planned to the end within {end} strokes"
+    return f"{before}told the drive end (strokes_left){within}"
 
 
 def _default_policy(policies: list[dict]) -> dict:
@@ -769,7 +781,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
             f"{_continuation_words(p) or 'the rule'}"
-            f"{'; told the drive end' if p.get('drive_end') else ''} | "
+            f"{_drive_end_words(p, '; ')} | "
             f"{_ci(r['planner_minus_rule'])} | {versus} | {versus_ground} | "
             f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
         )
@@ -1152,6 +1164,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--critic-entries", type=int, default=DEFAULT_CRITIC_ENTRIES,
                    help="rollout entries after the first stroke decided by the model's "
                         "candidate critic instead of the rule (0: the rule's alone)")
+    c.add_argument("--end-horizon", type=int, default=None,
+                   help="with --drive-end: plan to the end a drive ending within this many "
+                   "strokes (default: the horizon)")
     c.add_argument("--drive-end", action="store_true",
                    help="tell the planner the strokes left to the episode's end (strokes_left)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")

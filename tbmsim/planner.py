@@ -146,13 +146,16 @@ class RolloutPlanner:
         ground: bool = DEFAULT_GROUND,
         critic: CriticRule | None = None,
         critic_entries: int = DEFAULT_CRITIC_ENTRIES,
+        end_horizon: int | None = None,
     ) -> None:
         """``horizons``, ``span_horizons``: the candidate families' (None: the rule's horizon
         times ``HORIZON_FACTORS`` and ``SPAN_HORIZON_FACTORS``). ``critic``: a
         :class:`tbmsim.candidates.CriticRule` over this very rule (a
         checkpoint's ``feature_critic``); with ``critic_entries`` > 0 the rollouts continue
         with it instead of the plain rule at their first ``critic_entries`` entries after the
-        candidate's stroke (:func:`tbmsim.rollout.urgency_rollout_returns`)."""
+        candidate's stroke (:func:`tbmsim.rollout.urgency_rollout_returns`). ``end_horizon``:
+        a drive ending in fewer strokes than this (``decide``'s ``strokes_left``) is planned to
+        its end, with no credit for the life left then (None: ``horizon``)."""
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
                 f"the rollout planner continues with the urgency rule; got {type(rule).__name__}"
@@ -183,6 +186,9 @@ class RolloutPlanner:
         self.fills = tuple((float(h), float(f)) for h, f in fills)
         self.ground = bool(ground)
         self.critic_entries = int(critic_entries)
+        self.end_horizon = self.horizon if end_horizon is None else int(end_horizon)
+        if self.end_horizon < 1:
+            raise ValueError("end_horizon must be at least 1")
         if self.critic_entries < 0:
             raise ValueError("critic_entries must be at least 0")
         self.critic = None
@@ -210,7 +216,9 @@ class RolloutPlanner:
         )
 
     def describe(self) -> dict[str, object]:
-        """The settings, as the service and the benchmark report them."""
+        """The settings, as the service and the benchmark report them. ``end_horizon`` is left
+        out: it acts only on a caller's ``strokes_left``, and the held-out measurements the
+        service matches by these settings (``trainer evaluate-planner``) are played without."""
         return {
             "rule": self.rule.name,
             "futures": self.futures,
@@ -253,7 +261,7 @@ class RolloutPlanner:
         if life.min() > 0.0:
             return None
         horizon, terminal_price = self.horizon, self.terminal_price
-        if strokes_left is not None and strokes_left < horizon:
+        if strokes_left is not None and strokes_left < self.end_horizon:
             horizon, terminal_price = int(strokes_left), 0.0
         if rule_plan is None:
             rule_plan = self.rule(life)

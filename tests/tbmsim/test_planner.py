@@ -153,6 +153,15 @@ def test_the_drive_end_cuts_the_futures_and_the_policy_counts_the_strokes_left()
     assert last is not None and last.plan.replace == tuple(np.flatnonzero(life <= 0.0))
     with pytest.raises(ValueError, match="strokes_left"):
         planner.decide(life, strokes_left=0)
+    # With an end horizon beyond the horizon, a drive ending within it is planned to its end.
+    longer = RolloutPlanner(rule, config, futures=64, end_horizon=2 * planner.horizon)
+    assert longer.decide(life, strokes_left=2 * planner.horizon) == going_on
+    to_the_end = longer.decide(life, strokes_left=planner.horizon + 20)
+    assert [c.advantage for c in to_the_end.candidates] != [
+        c.advantage for c in going_on.candidates
+    ]
+    with pytest.raises(ValueError, match="end_horizon"):
+        RolloutPlanner(rule, config, end_horizon=0)
 
     seen: list[int | None] = []
 
