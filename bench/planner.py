@@ -600,6 +600,17 @@ def _default_policy(policies: list[dict]) -> dict:
     return policies[-1]
 
 
+def _quarter_verdict(fraction: dict) -> str:
+    """What a fraction of the oracle's gap and its bootstrap interval say of the goal."""
+    if fraction["bootstrap_low"] >= 0.25:
+        return "reaches a quarter, and its interval's lower end does too"
+    if fraction["fraction"] >= 0.25:
+        return "reaches a quarter on its mean, but its 95% interval still reaches below one"
+    if fraction["bootstrap_high"] < 0.25:
+        return "does not reach a quarter, and its 95% interval lies below one"
+    return "does not reach a quarter on its mean, though its 95% interval reaches above one"
+
+
 def _continuation_words(p: dict, before: str = "") -> str:
     """How a planner's rollouts continue after the candidate's stroke, where not with the plain
     rule alone ("" then)."""
@@ -689,20 +700,22 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "planner's).",
     ]
     default = _default_policy(report["policies"])
-    last = default["planner_gap_fraction"]
-    verdict = (
-        "reaches a quarter, and its interval's lower end does too"
-        if last["bootstrap_low"] >= 0.25
-        else "reaches a quarter on its mean, but its 95% interval still reaches below one"
-        if last["fraction"] >= 0.25
-        else "does not reach a quarter, and its 95% interval lies below one"
-        if last["bootstrap_high"] < 0.25
-        else "does not reach a quarter on its mean, though its 95% interval reaches above one"
-    )
+    verdict = _quarter_verdict(default["planner_gap_fraction"])
+    told = [e for e in report["policies"] if e["planner"].get("drive_end")]
+    drive_end = ""
+    if told:
+        f = told[-1]["planner_gap_fraction"]
+        drive_end = (
+            " Told the strokes left to each episode's end as well (`strokes_left`, which a site "
+            "gives where it knows its drive's length; \"The end of the drive\" below), the same "
+            f"planner closes {f['fraction']:.1%} [{f['bootstrap_low']:.1%}, "
+            f"{f['bootstrap_high']:.1%}]: it {_quarter_verdict(f)}."
+        )
     lines += [
         "",
         f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
-        f"these {report['oracle_episodes']} seeds it {verdict}. What ground changes: the futures "
+        f"these {report['oracle_episodes']} seeds it {verdict}.{drive_end} What ground changes: "
+        "the futures "
         "of the old planner started in unknown ground (fresh walks), which is what the oracle "
         "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
         "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
@@ -724,7 +737,9 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "80 validation seeds and nothing on the held-out ones (its row above; the section "
         "\"A better rollout continuation\" below). Left: the one-stroke reading of the ground "
         "(the UCS stays uncertain; the service stores one previous stroke), and "
-        "continuations that plan rather than follow a fixed policy. Distilling the planner "
+        "continuations that plan rather than follow a fixed policy. What did move it: the "
+        "end of the drive, which the planner had ignored (\"The end of the drive\" below). "
+        "Distilling the planner "
         "into the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
     if latency is not None:
