@@ -52,6 +52,11 @@ def run_cli(
         str(max_examples),
         "--seed",
         str(seed),
+        # Without this the command line keeps the examples it found in .hypothesis/ at the
+        # repository root and replays them in the next run: each run would depend on the ones
+        # before it (a clean clone's first run does not), not on its seed alone.
+        "--generation-database",
+        "none",
         "--report",
         "junit",
         "--report-junit-path",
