@@ -35,6 +35,13 @@ and how fast the wear are in the next strokes: what a planner with foresight exp
 from the past alone. Without a previous state (a first request, or every cutter renewed) the
 futures start anew as before.
 
+Where the caller knows how many strokes are left to the end of the drive (``strokes_left``:
+a request's, or :class:`PlannerPolicy` counting to the episode's end with ``drive_end``), a
+drive that ends within the horizon cuts the futures at its end, and the life left then earns no
+terminal credit: near breakthrough no cutter is renewed for strokes that will never be bored
+(issue 19: +0.036 per episode held out on the default site, docs/results.md, "The end of the
+drive"). The end of a drive is known in advance; it is not foresight.
+
 With a ``critic`` (a checkpoint's candidate critic over the same rule) and ``critic_entries``
 > 0 the rollouts continue with the critic's own policy instead of the rule at their first
 ``critic_entries`` entries after the candidate's stroke
