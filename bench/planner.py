@@ -119,6 +119,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         settings["critic_entries"] = args.critic_entries
     if args.end_horizon is not None:
         settings["end_horizon"] = args.end_horizon
+    if args.end_continuation:
+        settings["end_continuation"] = True
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -161,7 +163,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         "seed_range": args.seeds,
         "episodes": len(seeds),
         "planner": {**planner.describe(), "offer_model": bool(args.offer_model),
-                    "drive_end": bool(args.drive_end), "end_horizon": planner.end_horizon},
+                    "drive_end": bool(args.drive_end), "end_horizon": planner.end_horizon,
+                    "end_continuation": planner.end_continuation},
         "workers": args.workers,
         "wall_seconds": wall,
         "mean": {k: float(v.mean()) for k, v in reward.items()},
@@ -581,7 +584,8 @@ def _drive_end_words(p: dict, before: str) -> str:
         return ""
     end = p.get("end_horizon", p["horizon"])
     within = "" if end == p["horizon"] else f", planned to the end within {end} strokes"
-    return f"{before}told the drive end (strokes_left){within}"
+    rule = ", the rollouts' rule too" if p.get("end_continuation") else ""
+    return f"{before}told the drive end (strokes_left){within}{rule}"
 
 
 def _default_policy(policies: list[dict]) -> dict:
@@ -1182,6 +1186,9 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--end-horizon", type=int, default=None,
                    help="with --drive-end: plan to the end a drive ending within this many "
                    "strokes (default: the horizon)")
+    c.add_argument("--end-continuation", action="store_true",
+                   help="with --drive-end: the rule continuing the rollouts looks no further "
+                   "than the drive's end")
     c.add_argument("--drive-end", action="store_true",
                    help="tell the planner the strokes left to the episode's end (strokes_left)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")

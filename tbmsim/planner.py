@@ -154,6 +154,7 @@ class RolloutPlanner:
         critic: CriticRule | None = None,
         critic_entries: int = DEFAULT_CRITIC_ENTRIES,
         end_horizon: int | None = None,
+        end_continuation: bool = False,
     ) -> None:
         """``horizons``, ``span_horizons``: the candidate families' (None: the rule's horizon
         times ``HORIZON_FACTORS`` and ``SPAN_HORIZON_FACTORS``). ``critic``: a
@@ -162,7 +163,9 @@ class RolloutPlanner:
         with it instead of the plain rule at their first ``critic_entries`` entries after the
         candidate's stroke (:func:`tbmsim.rollout.urgency_rollout_returns`). ``end_horizon``:
         a drive ending in fewer strokes than this (``decide``'s ``strokes_left``) is planned to
-        its end, with no credit for the life left then (None: ``horizon``)."""
+        its end, with no credit for the life left then (None: ``horizon``).
+        ``end_continuation``: with ``strokes_left`` the rule that continues the rollouts looks
+        no further than the drive's end either (:func:`tbmsim.rollout.urgency_rollout_returns`)."""
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
                 f"the rollout planner continues with the urgency rule; got {type(rule).__name__}"
@@ -194,6 +197,7 @@ class RolloutPlanner:
         self.ground = bool(ground)
         self.critic_entries = int(critic_entries)
         self.end_horizon = self.horizon if end_horizon is None else int(end_horizon)
+        self.end_continuation = bool(end_continuation)
         if self.end_horizon < 1:
             raise ValueError("end_horizon must be at least 1")
         if self.critic_entries < 0:
@@ -223,9 +227,10 @@ class RolloutPlanner:
         )
 
     def describe(self) -> dict[str, object]:
-        """The settings, as the service and the benchmark report them. ``end_horizon`` is left
-        out: it acts only on a caller's ``strokes_left``, and the held-out measurements the
-        service matches by these settings (``trainer evaluate-planner``) are played without."""
+        """The settings, as the service and the benchmark report them. ``end_horizon`` and
+        ``end_continuation`` are left out: they act only on a caller's ``strokes_left``, and the
+        held-out measurements the service matches by these settings (``trainer
+        evaluate-planner``) are played without."""
         return {
             "rule": self.rule.name,
             "futures": self.futures,
@@ -305,6 +310,7 @@ class RolloutPlanner:
             terminal_price,
             self._continuation,
             self.critic_entries,
+            strokes_left if self.end_continuation else None,
         )
         advantage = returns - returns[0]
         mean = advantage.mean(axis=1)

@@ -419,6 +419,7 @@ def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python 
     levels,
     margin,
     scale,
+    end_strokes,
 ):
     n_candidates, n = first_masks.shape
     count, strokes = rotations.shape
@@ -448,7 +449,12 @@ def _rollout_kernel(  # pragma: no cover - compiled; checked against the Python 
                     if s == 0:
                         mask[:] = first_masks[c]
                     else:
-                        urgency_mask(state, mean_wear, horizon, urgency, span_bonus, mask)
+                        # Near the drive's end the rule looks no further than the end: a
+                        # cutter that lasts until then needs no renewal.
+                        ahead = horizon
+                        if end_strokes >= 0 and end_strokes - s < ahead:
+                            ahead = float(end_strokes - s)
+                        urgency_mask(state, mean_wear, ahead, urgency, span_bonus, mask)
                         if entries < critic_entries:
                             _critic_mask(
                                 state, mask, codes, w1, b1, w2, b2, w3, b3, c_wear, horizons,
@@ -512,6 +518,7 @@ def urgency_rollout_returns(
     terminal_price: float = 0.0,
     continuation: CriticContinuation | None = None,
     critic_entries: int = 0,
+    strokes_left: int | None = None,
 ) -> np.ndarray:
     """Return of replacing the cutters of each ``first_masks`` row now, then following the
     urgency rule (``rule_params``: its horizon, urgency and span_bonus; ``mean_wear``: its
@@ -526,6 +533,11 @@ def urgency_rollout_returns(
     ``continuation`` (:func:`critic_continuation`) with ``critic_entries`` > 0: the first
     ``critic_entries`` entries of each future after stroke 0 take the critic's plan over the
     rule's (the critic's own policy, a better base policy than the rule), later ones the rule's.
+
+    ``strokes_left``: the strokes left to the end of the drive from stroke 0 (None: it goes on).
+    At a later entry the rule then looks ahead no further than the end, the lesser of its
+    horizon and the strokes left (the end-aware urgency rule): a cutter that lasts until the
+    end is not renewed. The futures themselves are the caller's to cut at the end.
     """
     masks = np.ascontiguousarray(np.atleast_2d(np.asarray(first_masks, dtype=np.bool_)))
     n = config.n_cutters
@@ -535,6 +547,8 @@ def urgency_rollout_returns(
         raise ValueError("critic_entries must be at least 0")
     if critic_entries and continuation is None:
         raise ValueError("critic_entries needs a continuation")
+    if strokes_left is not None and strokes_left < 1:
+        raise ValueError(f"strokes_left must be at least 1, got {strokes_left}")
     if continuation is None or not critic_entries:
         continuation = _NO_CRITIC
     c = continuation
@@ -567,6 +581,7 @@ def urgency_rollout_returns(
         c.life_levels,
         float(c.margin),
         float(c.strokes_left_scale),
+        -1 if strokes_left is None else int(strokes_left),
     )
 
 
