@@ -497,6 +497,12 @@ class RecommendationRecord(BaseModel):
     q_value: float | None
     baseline: dict[str, Any]
     warnings: list[str]
+    planner: dict[str, Any] | None = Field(
+        None,
+        description="The rollout planner's report as the answer gave it (Recommendation's "
+        "`planner`); null for a request without the option, or one stored before the service "
+        "kept its answers.",
+    )
     feedback: list[FeedbackBrief]
 
 

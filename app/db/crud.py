@@ -275,6 +275,7 @@ def record_of(row: Recommendation) -> RecommendationRecord:
         q_value=row.q_value,
         baseline=dict(row.baseline),
         warnings=list(row.warnings),
+        planner=(row.answer or {}).get("planner"),
         feedback=[
             FeedbackBrief(
                 id=f.id,

@@ -178,3 +178,15 @@ def test_a_bad_strokes_left_is_a_422_naming_the_field(client, value):
     assert response.status_code == 422
     locs = [error["loc"] for error in response.json()["detail"]]
     assert ["body", "strokes_left"] in locs
+
+
+def test_the_stored_recommendation_keeps_the_planners_report(client):
+    """GET /history/latest (the page's "Load latest state") gives the planner's report of the
+    answer the machine got, and null for a request without the option."""
+    planned = _post(client, ENTRY, planner="rollout", tbm_id="TBM-H", stroke=1, strokes_left=1)
+    latest = client.get("/history/latest", params={"tbm_id": "TBM-H"})
+    assert latest.status_code == 200, latest.text
+    assert latest.json()["planner"] == planned["planner"]
+    assert latest.json()["planner"]["strokes_left"] == 1
+    _post(client, ENTRY, tbm_id="TBM-H", stroke=2)
+    assert client.get("/history/latest", params={"tbm_id": "TBM-H"}).json()["planner"] is None

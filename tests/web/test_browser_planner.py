@@ -177,3 +177,24 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
         ).fetchone()[0]
     )
     assert "planner" not in request
+
+
+def test_a_loaded_state_shows_the_planners_report_the_machine_got(page, live):
+    base, _, _ = live
+    page.goto(f"{base}/")
+    page.wait_for_selector("body[data-ready='true']")
+    page.check("#use-planner")
+    page.fill("#tbm-id", "TBM-PLAN")
+    page.fill("#stroke", "7")
+    page.fill("#strokes-left", "40")
+    told = _recommend(page, "fixed", ENTRY)
+    assert "40 strokes left to breakthrough" in told
+    # A fresh tab loads what the machine was told, the planner's line with it.
+    page.goto(f"{base}/")
+    page.wait_for_selector("body[data-ready='true']")
+    assert page.is_hidden("#planner-note")
+    page.fill("#tbm-id", "TBM-PLAN")
+    page.click("#load-latest-btn")
+    page.wait_for_selector("#planner-note:not([hidden])")
+    assert page.inner_text("#planner-note") == told
+    assert page.input_value("#stroke") == "7"
