@@ -13,10 +13,12 @@ from pathlib import Path
 
 import httpx
 import pytest
-from web_support import DEFAULT_N, serve
+from web_support import DEFAULT_N, fixed_plan_model, manifest_fields, serve
 
-from tbmsim.checkpoint import read_planner_evaluation
+from tbmsim.checkpoint import load_checkpoint, read_planner_evaluation
 from trainer.__main__ import main as trainer_main
+from trainer.agents import save_checkpoint
+from trainer.planner_evaluation import store_planner_evaluation
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -29,13 +31,25 @@ NO_ENTRY = [0.6] * DEFAULT_N
 
 @pytest.fixture(scope="module")
 def live(chromium, web_models: Path, tmp_path_factory: pytest.TempPathFactory):
-    """``fixed`` measured with the planner (2 episodes), ``idle`` not measured."""
+    """``fixed`` measured with the planner (2 episodes), ``idle`` not measured, and ``behind``
+    (never acts, like idle) measured, then stored as if the planner had lost to the model
+    alone."""
     root = tmp_path_factory.mktemp("planned-models")
     for name in ("fixed", "idle"):
         shutil.copytree(web_models / name, root / name)
+    # Its own id: a copied folder would carry idle's, and a models folder serves one per id.
+    save_checkpoint(fixed_plan_model({}), root / "behind", **manifest_fields("behind"))
     (root / "DEFAULT").write_text("fixed\n", encoding="utf-8")
-    code = trainer_main(["evaluate-planner", str(root / "fixed"), "--episodes", "2", "--write"])
-    assert code == 0
+    for name in ("fixed", "behind"):
+        code = trainer_main(["evaluate-planner", str(root / name), "--episodes", "2", "--write"])
+        assert code == 0
+    measured = read_planner_evaluation(root / "behind")
+    lost = measured.planner_minus_model.model_copy(
+        update={"mean": -0.2, "ci95_low": -0.3, "ci95_high": -0.1, "per_seed": [-0.2, -0.2]}
+    )
+    store_planner_evaluation(
+        load_checkpoint(root / "behind"), measured.model_copy(update={"planner_minus_model": lost})
+    )
     database = tmp_path_factory.mktemp("planned-live") / "live.sqlite"
     with serve(root, f"sqlite:///{database}") as base:
         yield base, database, root
@@ -99,13 +113,17 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
     drawn = _drawn_replacements(page)
     assert drawn == sorted(replace)
     assert 9 in drawn
-    source = answer["recommended_source"]
-    if source == "planner":
-        assert page.inner_text("#accept-btn") == "Accept planner's plan"
-        assert page.inner_text("#advised-label") == "Planner's plan"
-    else:
-        assert page.inner_text("#accept-btn") == "Accept model's plan"
-        assert "see the warnings" in note
+    chosen_plan = next(c for c in report["candidates"] if c["name"] == report["chosen"])
+    assert sorted(chosen_plan["replace"]) == drawn
+    assert page.inner_text("#accept-btn") == "Accept planner's plan"
+    assert page.inner_text("#advised-label") == "Planner's plan"
+    assert "The plan shown is the model's" not in note
+    # Where the planner lost to the rule on held-out episodes the service advises the rule's
+    # plan, and the page says so (this tiny model's planner did: its file says by how much).
+    advises_rule = answer["recommended_source"] == "baseline"
+    assert page.is_visible("#advice-note") is advises_rule
+    if advises_rule:
+        assert "the planner scored below the rule" in page.inner_text("#advice-note")
 
     # What it chose, and how it did with this model on held-out episodes (the file).
     chosen = (
@@ -165,6 +183,15 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
     assert "has not been measured with this model on held-out episodes" in note
     assert "python -m trainer evaluate-planner idle --write" in note
     assert "warn" in page.get_attribute("#planner-note", "class").split()
+
+    # A planner that lost to the model alone leaves the model's advice: the page says whose
+    # plan it shows, and the line is amber.
+    note = _recommend(page, "behind", ENTRY)
+    assert "The plan shown is the model's, not the planner's" in note
+    assert "planner minus model -0.20 [-0.30, -0.10]" in note
+    assert "warn" in page.get_attribute("#planner-note", "class").split()
+    assert page.inner_text("#accept-btn") == "Accept model's plan"
+    assert 9 not in _drawn_replacements(page)  # the idle model's own plan, not the planner's
 
     # Without the option the request carries no planner and the page shows no planner line.
     page.uncheck("#use-planner")

@@ -38,7 +38,7 @@ CHROMIUM_ARGS = [
 ]
 
 
-def _fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
+def fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
     model = TD3("MlpPolicy", SpacesOnly(n), policy_kwargs={"net_arch": [16]}, seed=0, device="cpu")
     last = model.policy.actor.mu[-2]
     with torch.no_grad():
@@ -49,7 +49,7 @@ def _fixed_plan_model(targets: dict[int, int], n: int = DEFAULT_N) -> TD3:
     return model
 
 
-def _manifest_fields(model_id: str, site: SiteConfig | None = None) -> dict:
+def manifest_fields(model_id: str, site: SiteConfig | None = None) -> dict:
     return {
         "model_id": model_id,
         "net_arch": [16],
@@ -99,16 +99,16 @@ def build_models(root: Path) -> Path:
     evaluated) and ``lagging`` (never acts, evaluated below the rule)."""
     root.mkdir(parents=True, exist_ok=True)
     save_checkpoint(
-        _fixed_plan_model(FIXED_TARGETS),
+        fixed_plan_model(FIXED_TARGETS),
         root / "fixed",
-        **_manifest_fields("fixed"),
+        **manifest_fields("fixed"),
         evaluation=EVALUATION,
     )
-    save_checkpoint(_fixed_plan_model({}), root / "idle", **_manifest_fields("idle"))
+    save_checkpoint(fixed_plan_model({}), root / "idle", **manifest_fields("idle"))
     save_checkpoint(
-        _fixed_plan_model({}),
+        fixed_plan_model({}),
         root / "lagging",
-        **_manifest_fields("lagging"),
+        **manifest_fields("lagging"),
         evaluation=EVALUATION_BELOW_RULE,
     )
     (root / "DEFAULT").write_text("fixed\n", encoding="utf-8")
@@ -124,7 +124,7 @@ def build_fleet_models(root: Path) -> Path:
     build_models(root)
     n = BIG_HEAD.n_cutters
     save_checkpoint(
-        _fixed_plan_model({n - 1: n - 1}, n), root / "head-62", **_manifest_fields("head-62",
+        fixed_plan_model({n - 1: n - 1}, n), root / "head-62", **manifest_fields("head-62",
                                                                                  BIG_HEAD)
     )
     return root

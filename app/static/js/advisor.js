@@ -257,8 +257,9 @@ function showRecommendation(rec, model, life, blocky) {
   state.selected = -1;
   state.after = rec.cutter_life_after || null;
   state.showAfter = false;
-  // With the planner at an entry the answer's plan is the planner's, not the model's.
-  state.advisedBy = rec.recommended_source === "planner" ? "planner" : "model";
+  // With the planner at an entry the answer's plan is the planner's, not the model's (unless
+  // the planner lost to the model on held-out episodes: then the model's advice stands).
+  state.advisedBy = plannersPlanShown(rec) ? "planner" : "model";
   $("advised-label").textContent = `${capitalized(state.advisedBy)}'s plan`;
   $("accept-btn").textContent = `Accept ${state.advisedBy}'s plan`;
   $("reset-plan-btn").textContent = `${capitalized(state.advisedBy)}'s plan`;
@@ -331,6 +332,17 @@ function showHeldOut(model) {
   line.textContent = text;
 }
 
+// Whether the answer's plan is the planner's choice (its replacements, no moves).
+function plannersPlanShown(rec) {
+  const report = rec.planner;
+  if (!report || !report.entry) return false;
+  const chosen = report.candidates.find((c) => c.name === report.chosen);
+  if (!chosen || (rec.move || []).length) return false;
+  const shown = [...rec.replace].sort((a, b) => a - b);
+  const planned = [...chosen.replace].sort((a, b) => a - b);
+  return shown.length === planned.length && shown.every((v, i) => v === planned[i]);
+}
+
 function capitalized(word) {
   return word.charAt(0).toUpperCase() + word.slice(1);
 }
@@ -371,8 +383,8 @@ function showPlanner(rec) {
         ? `; ${report.strokes_left} stroke${report.strokes_left === 1 ? "" : "s"} left to breakthrough`
         : "") +
       ").";
-    if (rec.recommended_source !== "planner") {
-      text += " The plan shown is not the planner's: see the warnings.";
+    if (!plannersPlanShown(rec)) {
+      text += " The plan shown is the model's, not the planner's: see the warnings.";
     }
   }
   const held = report.held_out;
