@@ -405,6 +405,18 @@ function showPlanner(rec) {
   note.textContent = text;
 }
 
+// An optional whole-number field: null when empty, its value when a whole number of at least
+// ``least``; otherwise an error in words naming the field.
+function optionalWholeNumber(id, least, label) {
+  const text = $(id).value.trim();
+  if (!text) return null;
+  const value = Number(text);
+  if (!Number.isInteger(value) || value < least) {
+    throw new Error(`${label} "${text}" is not a whole number of ${least} or more.`);
+  }
+  return value;
+}
+
 async function recommend(ev) {
   ev.preventDefault();
   clearError();
@@ -430,26 +442,17 @@ async function recommend(ev) {
   }
   const body = { cutter_life: life, blocky_broken: blocky, model: model.id };
   if ($("use-planner").checked) body.planner = "rollout";
-  // Read by the planner only: near breakthrough it renews no cutter for strokes never bored.
-  const left = $("strokes-left").value.trim();
-  if (left) {
-    const l = Number(left);
-    if (!Number.isInteger(l) || l < 1) {
-      showError(`Strokes left "${left}" is not a whole number of 1 or more.`);
-      return;
-    }
-    body.strokes_left = l;
-  }
-  const tbm = $("tbm-id").value.trim();
-  if (tbm) body.tbm_id = tbm;
-  const stroke = $("stroke").value.trim();
-  if (stroke) {
-    const s = Number(stroke);
-    if (!Number.isInteger(s) || s < 0) {
-      showError(`Stroke "${stroke}" is not a whole number of 0 or more.`);
-      return;
-    }
-    body.stroke = s;
+  try {
+    // Read by the planner only: near breakthrough it renews no cutter for strokes never bored.
+    const left = optionalWholeNumber("strokes-left", 1, "Strokes left");
+    if (left !== null) body.strokes_left = left;
+    const tbm = $("tbm-id").value.trim();
+    if (tbm) body.tbm_id = tbm;
+    const stroke = optionalWholeNumber("stroke", 0, "Stroke");
+    if (stroke !== null) body.stroke = stroke;
+  } catch (err) {
+    showError(err.message);
+    return;
   }
   const button = $("recommend-btn");
   button.disabled = true;
