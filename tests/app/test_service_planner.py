@@ -80,6 +80,11 @@ def test_the_planner_serves_a_small_site_and_is_stored_and_replayed(client):
     # The same stroke without the option is another body: a 409, as for any other change.
     del body["planner"]
     assert client.post("/recommend", json=body).status_code == 409
+    # The drive's end on this site too: with one stroke left only the cutter at 0 is renewed,
+    # where the drive going on renews a worn one with it.
+    assert set(first.json()["replace"]) > {1}
+    last = _post(client, life, model="small-idle", planner="rollout", strokes_left=1)
+    assert last["replace"] == [1] and last["planner"]["strokes_left"] == 1
 
 
 @pytest.mark.parametrize("value", ["bogus", "", 1, True, ["rollout"], {"name": "rollout"}])
