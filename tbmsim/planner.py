@@ -60,6 +60,7 @@ import numpy as np
 from tbmsim.actions import Plan, decode
 from tbmsim.candidates import Candidate, CriticRule, candidate_plans
 from tbmsim.config import SiteConfig
+from tbmsim.narrowing import narrow_span
 from tbmsim.policies import UrgencyRule
 from tbmsim.rollout import (
     critic_continuation,
@@ -75,6 +76,7 @@ __all__ = [
     "DEFAULT_GROUND",
     "DEFAULT_HORIZON",
     "DEFAULT_MARGIN_SE",
+    "DEFAULT_NARROW_SPAN",
     "DEFAULT_TERMINAL_PRICE",
     "HORIZON_FACTORS",
     "PlannedCandidate",
@@ -104,6 +106,9 @@ DEFAULT_GROUND = True
 # critic). The critic at their first 8 entries gained +0.027 per episode on 80 validation
 # seeds and nothing on the held-out ones (25.2% of the oracle's gap against 25.4%).
 DEFAULT_CRITIC_ENTRIES = 0
+# Issue 19 (docs/results.md, "Narrower spans by inward moves"): the chosen plan's innermost
+# renewals handed to used cutters moved in from the rest of its span (tbmsim.narrowing).
+DEFAULT_NARROW_SPAN = False
 
 
 @dataclass(frozen=True)
@@ -120,13 +125,19 @@ class PlannedCandidate:
 class PlannerDecision:
     """What the planner chose at one entry state, and why."""
 
-    plan: Plan
+    plan: Plan  # the chosen candidate's plan, narrowed by moves where the planner does that
     chosen: int  # index into ``candidates``; 0 is the rule's own plan
     candidates: tuple[PlannedCandidate, ...]
 
     @property
     def name(self) -> str:
         return self.candidates[self.chosen].candidate.name
+
+    @property
+    def narrowed(self) -> bool:
+        """True where the plan hands some of the chosen candidate's renewals to cutters moved
+        in (:func:`tbmsim.narrowing.narrow_span`)."""
+        return self.plan != self.candidates[self.chosen].candidate.plan
 
     @property
     def overrules_rule(self) -> bool:
@@ -155,6 +166,7 @@ class RolloutPlanner:
         critic_entries: int = DEFAULT_CRITIC_ENTRIES,
         end_horizon: int | None = None,
         end_continuation: bool = False,
+        narrow_span: bool = DEFAULT_NARROW_SPAN,
     ) -> None:
         """``horizons``, ``span_horizons``: the candidate families' (None: the rule's horizon
         times ``HORIZON_FACTORS`` and ``SPAN_HORIZON_FACTORS``). ``critic``: a
@@ -165,7 +177,10 @@ class RolloutPlanner:
         a drive ending in fewer strokes than this (``decide``'s ``strokes_left``) is planned to
         its end, with no credit for the life left then (None: ``horizon``).
         ``end_continuation``: with ``strokes_left`` the rule that continues the rollouts looks
-        no further than the drive's end either (:func:`tbmsim.rollout.urgency_rollout_returns`)."""
+        no further than the drive's end either (:func:`tbmsim.rollout.urgency_rollout_returns`).
+        ``narrow_span``: the chosen plan's innermost renewals are handed to used cutters moved
+        in from the rest of its span where that gains (:func:`tbmsim.narrowing.narrow_span`,
+        life priced at ``terminal_price``)."""
         if not isinstance(rule, UrgencyRule):
             raise TypeError(
                 f"the rollout planner continues with the urgency rule; got {type(rule).__name__}"
@@ -198,6 +213,7 @@ class RolloutPlanner:
         self.critic_entries = int(critic_entries)
         self.end_horizon = self.horizon if end_horizon is None else int(end_horizon)
         self.end_continuation = bool(end_continuation)
+        self.narrow_span = bool(narrow_span)
         if self.end_horizon < 1:
             raise ValueError("end_horizon must be at least 1")
         if self.critic_entries < 0:
@@ -230,8 +246,9 @@ class RolloutPlanner:
         """The settings, as the service and the benchmark report them. ``end_horizon`` and
         ``end_continuation`` are left out: they act only on a caller's ``strokes_left``, and the
         held-out measurements the service matches by these settings (``trainer
-        evaluate-planner``) are played without."""
-        return {
+        evaluate-planner``) are played without. ``narrow_span`` is listed only where it is on,
+        so that the measurements of the planner without it still match it."""
+        settings = {
             "rule": self.rule.name,
             "futures": self.futures,
             "horizon": self.horizon,
@@ -245,6 +262,9 @@ class RolloutPlanner:
             "ground": self.ground,
             "critic_entries": self.critic_entries,
         }
+        if self.narrow_span:
+            settings["narrow_span"] = True
+        return settings
 
     def decide(
         self,
@@ -290,7 +310,7 @@ class RolloutPlanner:
             candidates = _with_extra(candidates, life, extra)
         if len(candidates) == 1:
             only = PlannedCandidate(candidates[0], 0.0, 0.0)
-            return PlannerDecision(rule_plan, 0, (only,))
+            return PlannerDecision(self._narrowed(life, rule_plan), 0, (only,))
         masks = np.zeros((len(candidates), self.config.n_cutters), dtype=np.bool_)
         for row, candidate in zip(masks, candidates, strict=True):
             row[list(candidate.plan.replace)] = True
@@ -322,7 +342,12 @@ class RolloutPlanner:
             PlannedCandidate(c, float(m), float(e))
             for c, m, e in zip(candidates, mean, se, strict=True)
         )
-        return PlannerDecision(candidates[best].plan, best, scored)
+        return PlannerDecision(self._narrowed(life, candidates[best].plan), best, scored)
+
+    def _narrowed(self, life: np.ndarray, plan: Plan) -> Plan:
+        if not self.narrow_span:
+            return plan
+        return narrow_span(life, plan, self.config, self.terminal_price)
 
     def __call__(self, observation: np.ndarray) -> Plan:
         """As a ``tbmsim`` policy: the planner's plan at entries, the rule's elsewhere."""
