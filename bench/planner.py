@@ -86,6 +86,7 @@ from tbmsim.planner import (  # noqa: E402
     DEFAULT_GROUND,
     DEFAULT_HORIZON,
     DEFAULT_MARGIN_SE,
+    DEFAULT_NARROW_SPAN,
     DEFAULT_TERMINAL_PRICE,
     RolloutPlanner,
 )
@@ -121,6 +122,8 @@ def compare(args: argparse.Namespace, command: str) -> dict:
         settings["end_horizon"] = args.end_horizon
     if args.end_continuation:
         settings["end_continuation"] = True
+    if args.narrow_span is not None:
+        settings["narrow_span"] = args.narrow_span
     for key in ("horizons", "span_horizons", "life_levels", "fills"):
         value = getattr(args, key)
         if value is not None:
@@ -520,6 +523,24 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
         "oracle_reused": oracle.get("reused", []),
         "policies": [],
     }
+    # The oracle given the planner's span narrowing (research.experiments.oracle_narrow_check):
+    # the yardstick for a planner that narrows, which does what the replacement-only oracle
+    # could not.
+    narrowed_by_seed = None
+    if args.oracle_narrowed is not None:
+        narrowed = json.loads(args.oracle_narrowed.read_text(encoding="utf-8"))
+        narrowed_by_seed = {r["seed"]: r for r in narrowed["per_seed"]}
+        for seed, row in by_seed.items():
+            known = narrowed_by_seed.get(seed)
+            if known is None:
+                raise SystemExit(f"{args.oracle_narrowed}: has no row for the oracle's seed {seed}")
+            if abs(known["oracle"] - row["reward"]) > 1e-6:
+                raise SystemExit(
+                    f"{args.oracle_narrowed}: seed {seed}'s oracle reward differs from "
+                    f"{args.oracle}'s"
+                )
+        out["oracle_narrowed_file"] = _shown(args.oracle_narrowed)
+        out["oracle_narrowed_command"] = narrowed["command"]
     # The same fraction on the oracle's first --first seeds as well: the measurement made before
     # the oracle was extended, recomputed from the same files.
     first = set(sorted(by_seed)[: args.first]) if 0 < args.first < len(by_seed) else None
@@ -564,6 +585,11 @@ def gap_report(args: argparse.Namespace, command: str) -> dict:
                     policy[keep], oracle_reward[keep], rule[keep], args.resamples,
                     args.bootstrap_seed,
                 )
+            if narrowed_by_seed is not None:
+                ceiling = np.array([narrowed_by_seed[r["seed"]]["narrowed"] for r in rows])
+                entry[f"{kind}_gap_fraction_narrowed"] = _fraction(
+                    policy, ceiling, rule, args.resamples, args.bootstrap_seed
+                )
         out["policies"].append(entry)
     if first is not None:
         out["first_seeds"] = [min(first), max(first)]
@@ -574,7 +600,12 @@ def _planner_label(p: dict) -> str:
     return (f"planner K={p['futures']}, H={p['horizon']}, terminal price "
             f"{p['terminal_price']:g}, margin {p['margin_se']:g} se, ground "
             f"{'on' if p.get('ground') else 'off'}{_continuation_words(p, ', ')}"
-            f"{_drive_end_words(p, ', ')}")
+            f"{_drive_end_words(p, ', ')}{_narrow_words(p, ', ')}")
+
+
+def _narrow_words(p: dict, before: str) -> str:
+    """Whether the planner narrows its chosen plans' spans by inward moves ("" where not)."""
+    return f"{before}spans narrowed by moves" if p.get("narrow_span") else ""
 
 
 def _drive_end_words(p: dict, before: str) -> str:
@@ -596,7 +627,8 @@ def _default_policy(policies: list[dict]) -> dict:
         if (p["futures"], p["horizon"], p["terminal_price"], p["margin_se"],
                 bool(p.get("ground")), int(p.get("critic_entries", 0))) == (
                 DEFAULT_FUTURES, DEFAULT_HORIZON, DEFAULT_TERMINAL_PRICE, DEFAULT_MARGIN_SE,
-                DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and (
+                DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and bool(
+                p.get("narrow_span")) == DEFAULT_NARROW_SPAN and (
                 p["horizons"], p["span_horizons"], p["life_levels"], p.get("fills", [])
         ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []) and not p.get(
                 "drive_end"):
@@ -655,13 +687,35 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         ]
     first_header = "" if first is None else (
         f" | on the first seeds {first[0]}..{first[1]} (bootstrap 95% CI)")
+    with_moves = "oracle_narrowed_file" in report
+    if with_moves:
+        lines += [
+            "",
+            "The column \"of the gap to the oracle with moves\" measures against a higher "
+            "ceiling: the oracle's plans with the same span narrowing by inward moves that a "
+            "planner with `narrow_span` uses, kept at each entry where it raises the replayed "
+            f"episode's reward (`{report['oracle_narrowed_command']}`, "
+            f"[`{report['oracle_narrowed_file']}`](../{report['oracle_narrowed_file']})). The "
+            "replacement-only oracle cannot move a cutter, so a planner that moves cutters is "
+            "judged against this one.",
+        ]
+    moves_header = (" | of the gap to the oracle with moves (bootstrap 95% CI)"
+                    if with_moves else "")
     lines += [
         "",
         "| policy | held-out run | fraction of the gap closed (bootstrap 95% CI) | delta "
-        "method | policy - rule on these seeds | policy - best rule, all seeds | policy - "
-        f"default model, all seeds | decision p50 / p99 [ms]{first_header} |",
-        "|---|---|---|---|---|---|---|---|" + ("" if first is None else "---|"),
+        f"method{moves_header} | policy - rule on these seeds | policy - best rule, all seeds | "
+        f"policy - default model, all seeds | decision p50 / p99 [ms]{first_header} |",
+        "|---|---|---|---|---|---|---|---|" + ("" if first is None else "---|")
+        + ("---|" if with_moves else ""),
     ]
+
+    def moves_cell(e: dict, kind: str) -> str:
+        fm = e.get(f"{kind}_gap_fraction_narrowed")
+        if not with_moves or fm is None:
+            return ""
+        return (f" | {fm['fraction']:.1%} [{fm['bootstrap_low']:.1%}, "
+                f"{fm['bootstrap_high']:.1%}]")
 
     def first_cell(e: dict, kind: str) -> str:
         f1 = e.get(f"{kind}_gap_fraction_first")
@@ -678,7 +732,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             f"| {label} | `{e['compare_command']}` ({e['episodes']} seeds "
             f"{e['seeds'][0]}..{e['seeds'][1]}) | **{f['fraction']:.1%}** "
             f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] | "
-            f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}] | "
+            f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}]{moves_cell(e, 'planner')} | "
             f"{_ci(e['oracle_seeds_planner_minus_rule'])} | {_ci(e['planner_minus_rule'])} | "
             f"{_ci(e['planner_minus_model'])} | {d['p50'] * 1e3:.0f} / {d['p99'] * 1e3:.0f}"
             f"{first_cell(e, 'planner')} |"
@@ -688,7 +742,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     lines.append(
         f"| default model `{e['model']}` | the same run | **{f['fraction']:.1%}** "
         f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] | "
-        f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}] | "
+        f"[{f['delta_low']:.1%}, {f['delta_high']:.1%}]{moves_cell(e, 'model')} | "
         f"{_ci(e['oracle_seeds_model_minus_rule'])} | "
         f"{_ci(e['model_minus_rule'])} | - | -{first_cell(e, 'model')} |"
     )
@@ -705,7 +759,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
     ]
     default = _default_policy(report["policies"])
     verdict = _quarter_verdict(default["planner_gap_fraction"])
-    told = [e for e in report["policies"] if e["planner"].get("drive_end")]
+    told = [e for e in report["policies"]
+            if e["planner"].get("drive_end") and not e["planner"].get("narrow_span")]
     drive_end = ""
     if told:
         f = told[-1]["planner_gap_fraction"]
@@ -714,6 +769,19 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             "gives where it knows its drive's length; \"The end of the drive\" below), the same "
             f"planner closes {f['fraction']:.1%} [{f['bootstrap_low']:.1%}, "
             f"{f['bootstrap_high']:.1%}]: it {_quarter_verdict(f)}."
+        )
+    for e in report["policies"]:
+        fm = e.get("planner_gap_fraction_narrowed")
+        if not e["planner"].get("narrow_span") or fm is None:
+            continue
+        f = e["planner_gap_fraction"]
+        drive_end += (
+            f" With its spans narrowed by moves (\"Narrower spans by inward moves\" below)"
+            f"{_drive_end_words(e['planner'], ' and ')}, the planner closes {f['fraction']:.1%} "
+            f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] of the gap to the "
+            f"replacement-only oracle and {fm['fraction']:.1%} [{fm['bootstrap_low']:.1%}, "
+            f"{fm['bootstrap_high']:.1%}] of the gap to the oracle with the same moves: of the "
+            f"latter it {_quarter_verdict(fm)}."
         )
     lines += [
         "",
@@ -800,7 +868,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
             f"({rich} families) | {p['futures']} | {p['horizon']} | {p['terminal_price']:g} | "
             f"{p['margin_se']:g} | {'yes' if p.get('offer_model') else 'no'} | "
             f"{_continuation_words(p) or 'the rule'}"
-            f"{_drive_end_words(p, '; ')} | "
+            f"{_drive_end_words(p, '; ')}{_narrow_words(p, '; ')} | "
             f"{_ci(r['planner_minus_rule'])} | {versus} | {versus_ground} | "
             f"{r['decision_seconds']['p99'] * 1e3:.0f} |"
         )
@@ -1191,6 +1259,9 @@ def main(argv: list[str] | None = None) -> int:
                    "than the drive's end")
     c.add_argument("--drive-end", action="store_true",
                    help="tell the planner the strokes left to the episode's end (strokes_left)")
+    c.add_argument("--narrow-span", action=argparse.BooleanOptionalAction, default=None,
+                   help="narrow the chosen plan's span by inward moves (tbmsim.narrowing; "
+                   "default: the planner's)")
     c.add_argument("--horizons", type=_floats, default=None, help="e.g. 25,50,100,200")
     c.add_argument("--span-horizons", type=_floats, default=None, help="e.g. 100,300")
     c.add_argument("--life-levels", type=_floats, default=None, help="e.g. 0.5")
@@ -1208,6 +1279,9 @@ def main(argv: list[str] | None = None) -> int:
     g = sub.add_parser("gap", help="fraction of the oracle's gap closed, from compare runs")
     g.add_argument("compare", type=Path, nargs="+", help="compare JSON files (held-out)")
     g.add_argument("--oracle", type=Path, default=ROOT / "research/results/oracle_gap.json")
+    g.add_argument("--oracle-narrowed", type=Path, default=None,
+                   help="the oracle given the planner's span narrowing "
+                   "(research/results/oracle_narrow_check.json): a second fraction per row")
     g.add_argument("--validation", default="bench/results/planner_validation40*.json",
                    help="glob of the validation runs to tabulate")
     g.add_argument("--first", type=int, default=20,
