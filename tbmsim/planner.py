@@ -42,6 +42,12 @@ terminal credit: near breakthrough no cutter is renewed for strokes that will ne
 (issue 19: +0.036 per episode held out on the default site, docs/results.md, "The end of the
 drive"). The end of a drive is known in advance; it is not foresight.
 
+With ``narrow_span`` the plan chosen has its innermost renewals handed to used cutters moved in
+from the rest of its span, where that gains (:func:`tbmsim.narrowing.narrow_span`, life priced
+at ``terminal_price``): SPEC.md counts a move at its source, so an entry forced both near the
+centre and near the gauge need not pay for the span between them (docs/results.md, "Narrower
+spans by inward moves"). The candidates are scored as replacement-only plans, as before.
+
 With a ``critic`` (a checkpoint's candidate critic over the same rule) and ``critic_entries``
 > 0 the rollouts continue with the critic's own policy instead of the rule at their first
 ``critic_entries`` entries after the candidate's stroke
@@ -107,8 +113,9 @@ DEFAULT_GROUND = True
 # seeds and nothing on the held-out ones (25.2% of the oracle's gap against 25.4%).
 DEFAULT_CRITIC_ENTRIES = 0
 # Issue 19 (docs/results.md, "Narrower spans by inward moves"): the chosen plan's innermost
-# renewals handed to used cutters moved in from the rest of its span (tbmsim.narrowing).
-DEFAULT_NARROW_SPAN = False
+# renewals handed to used cutters moved in from the rest of its span (tbmsim.narrowing) gained
+# +0.162 [+0.134, +0.189] per episode on the 100 held-out seeds, as declared before the run.
+DEFAULT_NARROW_SPAN = True
 
 
 @dataclass(frozen=True)

@@ -107,7 +107,7 @@ def test_the_planner_narrows_its_chosen_plan_where_asked():
     rule = best_rule(config=CONFIG)
     life = _gauge_and_centre()
     life[28] = 0.02  # worn out within the rule's horizon: every candidate renews it
-    plain = RolloutPlanner(rule, CONFIG, futures=32).decide(life)
+    plain = RolloutPlanner(rule, CONFIG, futures=32, narrow_span=False).decide(life)
     narrowing = RolloutPlanner(rule, CONFIG, futures=32, narrow_span=True)
     decision = narrowing.decide(life)
     assert plain is not None and decision is not None
@@ -118,7 +118,9 @@ def test_the_planner_narrows_its_chosen_plan_where_asked():
     assert decision.narrowed and decision.plan.moves
     assert decision.plan == narrow_span(life, plain.plan, CONFIG, narrowing.terminal_price)
     assert narrowing.describe()["narrow_span"] is True
-    assert "narrow_span" not in RolloutPlanner(rule, CONFIG).describe()
+    # Listed only where on: the measurements of the planner without it still match it.
+    assert "narrow_span" not in RolloutPlanner(rule, CONFIG, narrow_span=False).describe()
+    assert RolloutPlanner(rule, CONFIG).narrow_span  # the default since the held-out run
 
 
 def test_a_narrowed_plan_plays_in_the_environment():

@@ -10,6 +10,7 @@ from tbmsim.actions import Plan, encode
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import VALIDATION_SEED_BASE, evaluate
+from tbmsim.narrowing import narrow_span
 from tbmsim.planner import PlannerPolicy, RolloutPlanner
 from tbmsim.policies import ThresholdRule, UrgencyRule, best_rule, mean_wear_per_stroke
 from tbmsim.rollout import sample_futures, urgency_rollout_returns
@@ -51,8 +52,15 @@ def test_every_plan_is_valid_and_renews_every_cutter_at_zero():
         assert decision.candidates[0].candidate.name == "rule"
         assert decision.candidates[0].candidate.plan == rule(life)
         assert decision.candidates[0].advantage == 0.0
-        assert decision.plan == decision.candidates[decision.chosen].candidate.plan
+        # The chosen candidate's plan, its span narrowed by moves (the default, narrow_span).
+        assert planner.narrow_span
+        assert decision.plan == narrow_span(
+            life, decision.candidates[decision.chosen].candidate.plan, config,
+            planner.terminal_price,
+        )
         zeros = set(np.flatnonzero(life <= 0).tolist())
+        served = {*decision.plan.replace, *(m.target for m in decision.plan.moves)}
+        assert zeros <= served
         for scored in decision.candidates:
             plan = scored.candidate.plan
             plan.validate(config.n_cutters)

@@ -72,10 +72,11 @@ def test_teacher_for_builds_the_served_planner(fast_site, planner_preset, rule, 
                        rule, critic) is critic
     teacher = teacher_for(planner_preset, fast_site, rule, critic)
     assert isinstance(teacher, PlannerTeacher) and teacher.elsewhere is critic
-    served = RolloutPlanner(rule, fast_site)
-    # The service's settings (tbmsim.planner's defaults: ground on), but planner_futures.
+    served = RolloutPlanner(rule, fast_site, narrow_span=False)
+    # The service's settings (tbmsim.planner's defaults: ground on), but planner_futures and
+    # no span narrowing (the distillation runs were made before it).
     assert teacher.planner.describe() == {**served.describe(), "futures": 8}
-    assert teacher.planner.ground
+    assert teacher.planner.ground and not teacher.planner.narrow_span
     blind = teacher_for(planner_preset.model_copy(update={"planner_ground": False}), fast_site,
                         rule, critic)
     assert blind.planner.describe() == {**served.describe(), "futures": 8, "ground": False}

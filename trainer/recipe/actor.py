@@ -94,11 +94,17 @@ def teacher_for(
     """The actor's demonstrator that ``preset.teacher`` names: the critic's policy, or the
     rollout planner over the site's tuned urgency rule with the service's settings (those of
     ``tbmsim.planner``) but ``planner_futures`` futures and ``planner_ground`` (off: futures
-    in unknown ground, the part of the planner the actor's history-free observation shows)."""
+    in unknown ground, the part of the planner the actor's history-free observation shows), and
+    without the span narrowing (``narrow_span``), which came after the distillation runs of
+    docs/results.md: their commands remake what they measured."""
     if preset.teacher == "critic":
         return critic
     planner = RolloutPlanner(
-        rule, config, futures=preset.planner_futures, ground=preset.planner_ground
+        rule,
+        config,
+        futures=preset.planner_futures,
+        ground=preset.planner_ground,
+        narrow_span=False,
     )
     return PlannerTeacher(planner, critic)
 
