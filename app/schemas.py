@@ -304,6 +304,23 @@ class PlannerReport(BaseModel):
         description="Cutters the model's own plan moves at this entry (null: no entry)."
     )
     candidates: list[PlannerCandidate] = Field(description="Every candidate (empty: no entry).")
+    replace: list[int] | None = Field(
+        default=None,
+        description="Cutters the planner's plan replaces: the chosen candidate's, less those it "
+        "moves or hands to moved cutters where the planner narrows spans (null: no entry, or "
+        "an answer stored before this field).",
+    )
+    move: list[MoveSpec] | None = Field(
+        default=None,
+        description="Cutters the planner's plan moves inward, each onto one of the chosen "
+        "candidate's inner renewals, so that the entry's span is narrower (settings' "
+        "narrow_span; empty where it moves none; null: no entry, or an answer stored before "
+        "this field).",
+    )
+    narrowed: bool = Field(
+        default=False,
+        description="The planner's plan narrows the chosen candidate's span by moves.",
+    )
     settings: dict[str, float | int | str | list[float]] = Field(
         description="futures, horizon, seed, terminal_price, margin_se, the rule it continues "
         "with and the candidate families' horizons and levels."

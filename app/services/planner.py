@@ -255,6 +255,9 @@ def report_of(planned: Planned) -> dict:
             "model_replace": None,
             "model_move": None,
             "candidates": [],
+            "replace": None,
+            "move": None,
+            "narrowed": False,
             "settings": planned.settings,
             "strokes_left": planned.strokes_left,
             "seconds": 0.0,
@@ -277,6 +280,9 @@ def report_of(planned: Planned) -> dict:
             }
             for c in decision.candidates
         ],
+        "replace": list(decision.plan.replace),
+        "move": moves_to_json(decision.plan.moves),
+        "narrowed": decision.narrowed,
         "settings": planned.settings,
         "strokes_left": planned.strokes_left,
         "seconds": planned.seconds,

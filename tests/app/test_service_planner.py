@@ -7,12 +7,19 @@ import numpy as np
 import pytest
 from app_support import SMALL_N, full_life
 
-from tbmsim.actions import Plan
+from tbmsim.actions import Plan, apply_plan, moves_to_json
+from tbmsim.config import SiteConfig
+from tbmsim.narrowing import narrow_span
 
 # Cutters 7 and 30 at 0, some worn: an entry state of the default site.
 ENTRY = full_life(c7=0.0, c30=0.0, c31=0.04, c35=0.2, c38=0.08)
 HEALTHY = full_life(c7=0.3, c30=0.02, c35=0.5)
 VOLATILE = {"recommendation_id", "created_at", "planner"}
+
+
+def _served(answer) -> set[int]:
+    """The cutters an answer's plan renews or hands a moved cutter to."""
+    return {*answer["replace"], *(m["to"] for m in answer["move"])}
 
 
 def _post(client, life, **extra):
@@ -31,17 +38,26 @@ def test_at_an_entry_state_the_plan_is_the_planners(client):
     names = [c["name"] for c in report["candidates"]]
     assert names[0] == "rule" and report["chosen"] in names
     chosen = report["candidates"][names.index(report["chosen"])]
-    assert planned["replace"] == chosen["replace"]
-    assert planned["move"] == []
-    assert {7, 30} <= set(planned["replace"])
-    Plan.build(replace=planned["replace"]).validate(len(ENTRY))
+    # The chosen candidate's plan with its span narrowed by moves (tbmsim.narrowing): cutter 7
+    # near the centre gets the worn cutter from 31 instead of a new one, and the entry's span
+    # starts at 30.
+    narrowed = narrow_span(
+        np.asarray(ENTRY), Plan.build(replace=chosen["replace"]), SiteConfig(),
+        report["settings"]["terminal_price"],
+    )
+    assert report["narrowed"] is True and narrowed.moves
+    assert planned["replace"] == report["replace"] == list(narrowed.replace)
+    assert planned["move"] == report["move"] == moves_to_json(narrowed.moves)
+    assert {7, 30} <= _served(planned) and 7 not in planned["replace"]
+    assert min(planned["replace"] + [m["from"] for m in planned["move"]]) >= 30
+    plan = Plan.build(planned["replace"], [(m["from"], m["to"]) for m in planned["move"]])
+    plan.validate(len(ENTRY))
     # The rule's candidate is the baseline's plan; the model's own plan is kept in the report.
     assert report["candidates"][0]["replace"] == plain["baseline"]["replace"]
     assert report["model_replace"] == plain["replace"]
     assert report["overrules_rule"] == (report["chosen"] != "rule")
     assert planned["baseline"] == plain["baseline"]
-    after = np.asarray(ENTRY)
-    after[planned["replace"]] = 1.0
+    after = apply_plan(np.asarray(ENTRY), plan).state
     assert planned["cutter_life_after"] == pytest.approx(after.tolist())
     settings = report["settings"]
     assert settings["futures"] >= 2 and settings["horizon"] >= 1
@@ -134,10 +150,10 @@ def test_with_a_stored_previous_stroke_the_planner_reads_the_ground(client):
     life = np.clip(life, 0.0, 1.0)
     planned = _post(client, life.tolist(), planner="rollout", tbm_id="TBM-G", stroke=2)
     assert planned["planner"]["entry"] is True
-    assert {7, 30} <= set(planned["replace"])
+    assert {7, 30} <= _served(planned)
     # Without the stored stroke (no tbm_id) the futures start anew: still a valid entry plan.
     fresh = _post(client, life.tolist(), planner="rollout")
-    assert {7, 30} <= set(fresh["replace"])
+    assert {7, 30} <= _served(fresh)
     # Other futures: the candidates' advantages differ from those of the stored-stroke answer.
     assert len(fresh["planner"]["candidates"]) > 1
     assert [c["advantage"] for c in fresh["planner"]["candidates"]] != [
@@ -160,8 +176,8 @@ def test_at_the_end_of_the_drive_the_planner_renews_only_what_the_last_strokes_n
     assert last["planner"]["strokes_left"] == 1
     # One stroke left: renewing a cutter that still has life costs its replacement and buys
     # nothing, so the plan renews the two cutters at 0 and no other.
-    assert set(going_on["replace"]) > {7, 30}
-    assert last["replace"] == [7, 30]
+    assert _served(going_on) > {7, 30}
+    assert last["replace"] == [7, 30] and last["move"] == []
     assert last["planner"]["chosen"] == "broken"
     # A drive that ends beyond the horizon plans as one that goes on.
     far = _post(client, ENTRY, planner="rollout", strokes_left=10**6)

@@ -27,6 +27,10 @@ ENTRY[9] = 0.0  # a cutter at 0: an entry the planner decides
 ENTRY[12] = 0.05
 ENTRY[30] = 0.04
 NO_ENTRY = [0.6] * DEFAULT_N
+# Blocky rock broke a cutter near the centre (2) and one near the gauge (30); 31 is worn out.
+WIDE = [0.85] * DEFAULT_N
+WIDE[2] = WIDE[30] = 0.0
+WIDE[31] = 0.03
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +153,20 @@ def test_the_planner_option_plans_an_entry_and_shows_its_held_out_measurement(pa
     assert [(decision, json.loads(performed)) for decision, performed in rows] == [
         ("accepted", None)
     ]
+
+    # An entry across the whole head: the planner narrows its span by moving the worn cutter
+    # at 31 onto 2 (tbmsim.narrowing), says so, and the page draws and offers that plan.
+    note = _recommend(page, "fixed", WIDE)
+    answer = httpx.post(
+        f"{base}/recommend", json={"cutter_life": WIDE, "model": "fixed", "planner": "rollout"}
+    ).json()
+    report = answer["planner"]
+    assert report["narrowed"] is True and answer["move"] == report["move"]
+    assert {"from": 31, "to": 2} in answer["move"] and 2 not in answer["replace"]
+    moved = ", ".join(f"{m['from']} to {m['to']}" for m in answer["move"])
+    assert f"inward ({moved}) instead of renewing the inner position" in note
+    assert page.inner_text("#accept-btn") == "Accept planner's plan"
+    assert "The plan shown is the model's" not in note
 
     # One stroke left to breakthrough: the planner renews the cutter at 0 and no other.
     page.fill("#strokes-left", "1")

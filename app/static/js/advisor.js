@@ -332,15 +332,38 @@ function showHeldOut(model) {
   line.textContent = text;
 }
 
-// Whether the answer's plan is the planner's choice (its replacements, no moves).
+// The planner's plan as a comparable text: its replacements and its moves, each sorted.
+function planKey(replace, moves) {
+  const cutters = [...replace].sort((a, b) => a - b).join(",");
+  const moved = (moves || []).map((m) => `${m.from}>${m.to}`).sort().join(",");
+  return `${cutters}|${moved}`;
+}
+
+// Whether the answer's plan is the planner's: the chosen candidate's, narrowed by moves where
+// the planner narrows spans (an answer stored before the report had its plan: the candidate's).
 function plannersPlanShown(rec) {
   const report = rec.planner;
   if (!report || !report.entry) return false;
-  const chosen = report.candidates.find((c) => c.name === report.chosen);
-  if (!chosen || (rec.move || []).length) return false;
-  const shown = [...rec.replace].sort((a, b) => a - b);
-  const planned = [...chosen.replace].sort((a, b) => a - b);
-  return shown.length === planned.length && shown.every((v, i) => v === planned[i]);
+  let planned;
+  if (Array.isArray(report.replace)) {
+    planned = planKey(report.replace, report.move);
+  } else {
+    const chosen = report.candidates.find((c) => c.name === report.chosen);
+    if (!chosen) return false;
+    planned = planKey(chosen.replace, []);
+  }
+  return planKey(rec.replace, rec.move) === planned;
+}
+
+// The moves that narrow the planner's span, in words ("" where there are none).
+function narrowingWords(report) {
+  if (!report.narrowed || !(report.move || []).length) return "";
+  const moves = report.move.map((m) => `${m.from} to ${m.to}`).join(", ");
+  const count = report.move.length;
+  return (
+    ` It narrows the entry's span by moving ${count} used cutter${count === 1 ? "" : "s"} ` +
+    `inward (${moves}) instead of renewing the inner position${count === 1 ? "" : "s"}.`
+  );
 }
 
 function capitalized(word) {
@@ -382,7 +405,8 @@ function showPlanner(rec) {
       (typeof report.strokes_left === "number"
         ? `; ${report.strokes_left} stroke${report.strokes_left === 1 ? "" : "s"} left to breakthrough`
         : "") +
-      ").";
+      ")." +
+      narrowingWords(report);
     if (!plannersPlanShown(rec)) {
       text += " The plan shown is the model's, not the planner's: see the warnings.";
     }
