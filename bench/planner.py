@@ -799,7 +799,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "It reads the past only (the life one stroke before, the service's stored previous "
         "stroke), never the episode's future.",
         "",
-        "What is left: most of the gap. On validation seeds richer candidate sets (23 "
+        "What else was tried. On validation seeds richer candidate sets (23 "
         "families, filled spans among them), a margin of 1 se, terminal price 3, H = 200, "
         "K = 1024 and the model's own plan as a candidate moved the gain by less than their "
         "noise (table below): the candidates and the estimates are not what limits it. A "
@@ -810,7 +810,10 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "\"A better rollout continuation\" below). Left: the one-stroke reading of the ground "
         "(the UCS stays uncertain; the service stores one previous stroke), and "
         "continuations that plan rather than follow a fixed policy. What did move it: the "
-        "end of the drive, which the planner had ignored (\"The end of the drive\" below). "
+        "end of the drive, which the planner had ignored (\"The end of the drive\" below), "
+        "and, most, moves: every plan before, the oracle's too, only replaced cutters, and a "
+        "move, counted at its source, narrows an entry's span (\"Narrower spans by inward "
+        "moves\" below). "
         "Distilling the planner "
         "into the TD3 actor: the section \"Distilling the planner into the TD3 actor\" below.",
     ]
