@@ -619,21 +619,65 @@ def _drive_end_words(p: dict, before: str) -> str:
     return f"{before}told the drive end (strokes_left){within}{rule}"
 
 
-def _default_policy(policies: list[dict]) -> dict:
+def _default_policy(policies: list[dict], narrow_span: bool = DEFAULT_NARROW_SPAN) -> dict:
     """The held-out row whose planner has ``tbmsim.planner``'s default settings (the one the
-    service serves); the last row where none has."""
+    service serves), with ``narrow_span`` as given; the last row where none has."""
     for e in policies:
         p = e["planner"]
         if (p["futures"], p["horizon"], p["terminal_price"], p["margin_se"],
                 bool(p.get("ground")), int(p.get("critic_entries", 0))) == (
                 DEFAULT_FUTURES, DEFAULT_HORIZON, DEFAULT_TERMINAL_PRICE, DEFAULT_MARGIN_SE,
                 DEFAULT_GROUND, DEFAULT_CRITIC_ENTRIES) and bool(
-                p.get("narrow_span")) == DEFAULT_NARROW_SPAN and (
+                p.get("narrow_span")) == narrow_span and (
                 p["horizons"], p["span_horizons"], p["life_levels"], p.get("fills", [])
         ) == ([25.0, 50.0, 100.0, 200.0], [100.0, 300.0], [0.5], []) and not p.get(
                 "drive_end"):
             return e
     return policies[-1]
+
+
+def _closes(e: dict) -> tuple[str, dict]:
+    """What a held-out row closes, in words, and the fraction item 3 judges it by: of the gap
+    to the oracle with moves where the planner moves cutters and that oracle was measured."""
+    f = e["planner_gap_fraction"]
+    replacement = f"{f['fraction']:.1%} [{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}]"
+    fm = e.get("planner_gap_fraction_narrowed")
+    if not e["planner"].get("narrow_span") or fm is None:
+        return replacement, f
+    return (
+        f"{fm['fraction']:.1%} [{fm['bootstrap_low']:.1%}, {fm['bootstrap_high']:.1%}] of the "
+        f"gap to the oracle with the same moves ({replacement} of the replacement-only "
+        "oracle's)", fm,
+    )
+
+
+def _verdicts(policies: list[dict], default: dict, seeds: int) -> str:
+    """The default planner's row judged against the goal, then the same planner told the drive
+    end, then (where the default narrows spans) the two without the narrowing."""
+    words, judged = _closes(default)
+    text = (f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
+            f"these {seeds} seeds it closes {words}, so it {_quarter_verdict(judged)}.")
+    narrow = bool(default["planner"].get("narrow_span"))
+    told = [e for e in policies if e["planner"].get("drive_end")
+            and bool(e["planner"].get("narrow_span")) == narrow]
+    if told:
+        words, judged = _closes(told[-1])
+        text += (" Told the strokes left to each episode's end as well (`strokes_left`, which a "
+                 "site gives where it knows its drive's length; \"The end of the drive\" "
+                 f"below), it closes {words}: it {_quarter_verdict(judged)}.")
+    if narrow:
+        before = _default_policy(policies, narrow_span=False)
+        told = [e for e in policies if e["planner"].get("drive_end")
+                and not e["planner"].get("narrow_span")]
+        if before is not default:
+            words, judged = _closes(before)
+            text += (" Without its spans narrowed by moves (\"Narrower spans by inward moves\" "
+                     f"below) it closed {words}: it {_quarter_verdict(judged)}")
+            if told:
+                words, judged = _closes(told[-1])
+                text += f"; told the drive end, {words}: it {_quarter_verdict(judged)}"
+            text += "."
+    return text
 
 
 def _quarter_verdict(fraction: dict) -> str:
@@ -758,36 +802,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "planner's).",
     ]
     default = _default_policy(report["policies"])
-    verdict = _quarter_verdict(default["planner_gap_fraction"])
-    told = [e for e in report["policies"]
-            if e["planner"].get("drive_end") and not e["planner"].get("narrow_span")]
-    drive_end = ""
-    if told:
-        f = told[-1]["planner_gap_fraction"]
-        drive_end = (
-            " Told the strokes left to each episode's end as well (`strokes_left`, which a site "
-            "gives where it knows its drive's length; \"The end of the drive\" below), the same "
-            f"planner closes {f['fraction']:.1%} [{f['bootstrap_low']:.1%}, "
-            f"{f['bootstrap_high']:.1%}]: it {_quarter_verdict(f)}."
-        )
-    for e in report["policies"]:
-        fm = e.get("planner_gap_fraction_narrowed")
-        if not e["planner"].get("narrow_span") or fm is None:
-            continue
-        f = e["planner_gap_fraction"]
-        drive_end += (
-            f" With its spans narrowed by moves (\"Narrower spans by inward moves\" below)"
-            f"{_drive_end_words(e['planner'], ' and ')}, the planner closes {f['fraction']:.1%} "
-            f"[{f['bootstrap_low']:.1%}, {f['bootstrap_high']:.1%}] of the gap to the "
-            f"replacement-only oracle and {fm['fraction']:.1%} [{fm['bootstrap_low']:.1%}, "
-            f"{fm['bootstrap_high']:.1%}] of the gap to the oracle with the same moves: of the "
-            f"latter it {_quarter_verdict(fm)}."
-        )
-    lines += [
-        "",
-        f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
-        f"these {report['oracle_episodes']} seeds it {verdict}.{drive_end} What ground changes: "
-        "the futures "
+    lines += ["", _verdicts(report["policies"], default, report["oracle_episodes"])
+              + " What ground changes: the futures "
         "of the old planner started in unknown ground (fresh walks), which is what the oracle "
         "knows and the rule does not: where blocky breaks are likely (the 1-in-10 band of "
         "Table 1) and how fast cutters wear. The ground drifts by at most 5% of its range a "
@@ -845,7 +861,8 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     reports = [(path, json.loads(path.read_text(encoding="utf-8"))) for path in validation]
-    held_out_at = default["compare_created_at"]
+    # The validation rows the ground planner was chosen by came before its held-out run.
+    held_out_at = _default_policy(report["policies"], narrow_span=False)["compare_created_at"]
     bases = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_base")}
     # The ground planner with the other settings at their defaults: the current default's row.
     grounds = {tuple(r["seeds"]): r for path, r in reports if path.stem.endswith("_ground")}
@@ -863,7 +880,7 @@ def gap_markdown(report: dict, validation: list[Path], latency: dict | None) -> 
         versus_ground = paired_with(r, grounds.get(tuple(r["seeds"])))
         rich = len(p["horizons"]) + len(p["span_horizons"]) + len(p["life_levels"]) + len(
             p.get("fills", []))
-        late = " (run after the default's held-out run: not used to choose it)" if (
+        late = " (run after the ground planner's held-out run: not used to choose ground)" if (
             r["created_at"] > held_out_at) else ""
         lines.append(
             f"| `{path.name}`{late} | {r['seeds'][0]}..{r['seeds'][1]} | "
