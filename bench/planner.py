@@ -1296,6 +1296,11 @@ def main(argv: list[str] | None = None) -> int:
     lat.add_argument("--rounds", type=int, default=3)
     lat.add_argument("--model", default="critic-plan-0")
     lat.add_argument("--out", type=Path, default=ROOT / "bench/results/planner_latency.json")
+    lat.add_argument("--compare", type=Path,
+                     default=ROOT / "bench/results/planner_compare.json",
+                     help="the compare run whose section --doc writes again, quoting this run")
+    lat.add_argument("--doc", type=Path, default=None,
+                     help="markdown file whose planner section to write again")
     g = sub.add_parser("gap", help="fraction of the oracle's gap closed, from compare runs")
     g.add_argument("compare", type=Path, nargs="+", help="compare JSON files (held-out)")
     g.add_argument("--oracle", type=Path, default=ROOT / "research/results/oracle_gap.json")
@@ -1400,6 +1405,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         report = latency(args, command)
         _write_report(args.out, report)
+        if args.doc is not None:
+            # The section of the compare run it belongs to, that run's numbers unchanged.
+            compared = json.loads(args.compare.read_text(encoding="utf-8"))
+            write_section(args.doc, markdown(compared, report))
         print(json.dumps({k: v for k, v in report.items() if k != "command"}, indent=1))
     return 0
 
