@@ -1,7 +1,7 @@
 """Narrowing an entry's span with inward moves.
 
 An entry pays ``gamma * (d_c + 1) / n`` for its span ``d_c``, the largest minus the smallest
-index acted on, and a move is acted on at its source (SPEC.md, "Reward"): moving the used
+index acted on, and a move is acted on at its source (docs/model.md, 6.1): moving the used
 cutter at ``s`` onto a position ``t < s`` (the cutter at ``t`` is taken out, ``s`` gets a new
 one) serves ``t`` without reaching in to ``t``. Where an entry renews a cutter far inward of
 the others (a blocky break near the centre and another near the gauge), handing the inner

@@ -44,9 +44,10 @@ drive"). The end of a drive is known in advance; it is not foresight.
 
 With ``narrow_span`` the plan chosen has its innermost renewals handed to used cutters moved in
 from the rest of its span, where that gains (:func:`tbmsim.narrowing.narrow_span`, life priced
-at ``terminal_price``): SPEC.md counts a move at its source, so an entry forced both near the
-centre and near the gauge need not pay for the span between them (docs/results.md, "Narrower
-spans by inward moves"). The candidates are scored as replacement-only plans, as before.
+at ``terminal_price``): the reward (docs/model.md, 6.1) counts a move at its source, so an
+entry forced both near the centre and near the gauge need not pay for the span between them
+(docs/results.md, "Narrower spans by inward moves"). The candidates are scored as
+replacement-only plans, as before.
 
 With a ``critic`` (a checkpoint's candidate critic over the same rule) and ``critic_entries``
 > 0 the rollouts continue with the critic's own policy instead of the rule at their first

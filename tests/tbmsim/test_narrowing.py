@@ -38,8 +38,8 @@ def test_the_centre_renewal_goes_to_a_cutter_moved_in_and_the_stroke_pays_less()
     after = apply_plan(life, narrowed).state
     assert after[2] == pytest.approx(0.6)  # the used cutter from 28, at a slow-wearing radius
     assert after[28] == after[30] == 1.0
-    # SPEC.md's reward: the span is 30 - 28 instead of 30 - 2, at a move's price over 28's and
-    # 2's replacements.
+    # The reward (docs/model.md, 6.1): the span is 30 - 28 instead of 30 - 2, at a move's price
+    # over 28's and 2's replacements.
     w, c_w = CONFIG.cutter_weight_list, CONFIG.cutter_weight_sum
     expected = CONFIG.gamma * 26 / CONFIG.n_cutters - (
         CONFIG.beta * w[28] - CONFIG.alpha * (w[28] + w[2])
