@@ -72,12 +72,12 @@ def narrow_span(life: np.ndarray, plan: Plan, config: SiteConfig, life_price: fl
         pool = np.flatnonzero(usable[lo : hi + 1]) + lo
         if len(pool) < k:
             continue
+        pool_cost, pool_worn = source_cost[pool], worn[pool]
         free = np.ones(len(pool), dtype=np.bool_)
         moves, cost = [], 0.0
         for target in renewals[:k]:
             per_source = (
-                source_cost[pool]
-                + life_price * alpha * weight[target] * worn[pool]
+                pool_cost + life_price * alpha * weight[target] * pool_worn
                 - alpha * weight[target]
             )
             pick = int(np.argmin(np.where(free, per_source, np.inf)))
