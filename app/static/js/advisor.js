@@ -259,7 +259,7 @@ function showRecommendation(rec, model, life, blocky) {
   state.showAfter = false;
   // With the planner at an entry the answer's plan is the planner's, not the model's (unless
   // the planner lost to the model on held-out episodes: then the model's advice stands).
-  state.advisedBy = plannersPlanShown(rec) ? "planner" : "model";
+  state.advisedBy = plannersPlanShown(rec, state.modelTargets) ? "planner" : "model";
   $("advised-label").textContent = `${capitalized(state.advisedBy)}'s plan`;
   $("accept-btn").textContent = `Accept ${state.advisedBy}'s plan`;
   $("reset-plan-btn").textContent = `${capitalized(state.advisedBy)}'s plan`;
@@ -332,27 +332,21 @@ function showHeldOut(model) {
   line.textContent = text;
 }
 
-// The planner's plan as a comparable text: its replacements and its moves, each sorted.
-function planKey(replace, moves) {
-  const cutters = [...replace].sort((a, b) => a - b).join(",");
-  const moved = (moves || []).map((m) => `${m.from}>${m.to}`).sort().join(",");
-  return `${cutters}|${moved}`;
-}
-
-// Whether the answer's plan is the planner's: the chosen candidate's, narrowed by moves where
-// the planner narrows spans (an answer stored before the report had its plan: the candidate's).
-function plannersPlanShown(rec) {
+// Whether the plan drawn (``shown``, per-cutter targets) is the planner's: the chosen
+// candidate's, narrowed by moves where the planner narrows spans (an answer stored before the
+// report had its plan: the candidate's).
+function plannersPlanShown(rec, shown) {
   const report = rec.planner;
   if (!report || !report.entry) return false;
   let planned;
   if (Array.isArray(report.replace)) {
-    planned = planKey(report.replace, report.move);
+    planned = targetsOf(shown.length, report.replace, report.move || []);
   } else {
     const chosen = report.candidates.find((c) => c.name === report.chosen);
     if (!chosen) return false;
-    planned = planKey(chosen.replace, []);
+    planned = targetsOf(shown.length, chosen.replace, []);
   }
-  return planKey(rec.replace, rec.move) === planned;
+  return same(planned, shown);
 }
 
 // The moves that narrow the planner's span, in words ("" where there are none).
@@ -407,7 +401,7 @@ function showPlanner(rec) {
         : "") +
       ")." +
       narrowingWords(report);
-    if (!plannersPlanShown(rec)) {
+    if (state.advisedBy !== "planner") {
       text += " The plan shown is the model's, not the planner's: see the warnings.";
     }
   }
