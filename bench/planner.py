@@ -651,6 +651,19 @@ def _closes(e: dict) -> tuple[str, dict]:
     )
 
 
+def _last_told(policies: list[dict], narrow: bool) -> dict | None:
+    """The last held-out row told the drive end, with or without the span narrowing."""
+    told = [e for e in policies if e["planner"].get("drive_end")
+            and bool(e["planner"].get("narrow_span")) == narrow]
+    return told[-1] if told else None
+
+
+def _closed_words(e: dict) -> str:
+    """What a held-out row closes and what that says of the goal, in words."""
+    words, judged = _closes(e)
+    return f"{words}: it {_quarter_verdict(judged)}"
+
+
 def _verdicts(policies: list[dict], default: dict, seeds: int) -> str:
     """The default planner's row judged against the goal, then the same planner told the drive
     end, then (where the default narrows spans) the two without the narrowing."""
@@ -658,25 +671,19 @@ def _verdicts(policies: list[dict], default: dict, seeds: int) -> str:
     text = (f"The planner's default is the row \"{_planner_label(default['planner'])}\": on "
             f"these {seeds} seeds it closes {words}, so it {_quarter_verdict(judged)}.")
     narrow = bool(default["planner"].get("narrow_span"))
-    told = [e for e in policies if e["planner"].get("drive_end")
-            and bool(e["planner"].get("narrow_span")) == narrow]
+    told = _last_told(policies, narrow)
     if told:
-        words, judged = _closes(told[-1])
         text += (" Told the strokes left to each episode's end as well (`strokes_left`, which a "
                  "site gives where it knows its drive's length; \"The end of the drive\" "
-                 f"below), it closes {words}: it {_quarter_verdict(judged)}.")
-    if narrow:
-        before = _default_policy(policies, narrow_span=False)
-        told = [e for e in policies if e["planner"].get("drive_end")
-                and not e["planner"].get("narrow_span")]
-        if before is not default:
-            words, judged = _closes(before)
-            text += (" Without its spans narrowed by moves (\"Narrower spans by inward moves\" "
-                     f"below) it closed {words}: it {_quarter_verdict(judged)}")
-            if told:
-                words, judged = _closes(told[-1])
-                text += f"; told the drive end, {words}: it {_quarter_verdict(judged)}"
-            text += "."
+                 f"below), it closes {_closed_words(told)}.")
+    before = _default_policy(policies, narrow_span=False) if narrow else default
+    if before is not default:
+        text += (" Without its spans narrowed by moves (\"Narrower spans by inward moves\" "
+                 f"below) it closed {_closed_words(before)}")
+        told = _last_told(policies, False)
+        if told:
+            text += f"; told the drive end, {_closed_words(told)}"
+        text += "."
     return text
 
 
