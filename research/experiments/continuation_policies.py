@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 from pathlib import Path
 
 import numpy as np
 
+from research.experiments.reports import command_line
 from tbmsim.actions import Plan
 from tbmsim.checkpoint import load_checkpoint
 from tbmsim.env import CutterChangingEnv
@@ -111,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: {reward.mean():.3f}, - rule {diff['mean']:+.3f} "
               f"[{diff['low']:+.3f}, {diff['high']:+.3f}]", flush=True)
     report = {
-        "command": "python -m research.experiments.continuation_policies "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+        "command": command_line("research.experiments.continuation_policies", argv),
         "rule": rule.name,
         "rule_mean_reward": float(base.mean()),
         "seeds": [seeds[0], seeds[-1]],

@@ -12,13 +12,12 @@ this measures what the narrowing alone is worth, before it went into the planner
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from research.experiments.oracle_lp_check import save_report
+from research.experiments.reports import command_line, save_report
 from tbmsim.actions import Plan
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import VALIDATION_SEED_BASE, evaluate, paired_interval
@@ -62,8 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         })
         print(rows[-1], flush=True)
     report = {
-        "command": "python -m research.experiments.narrowed_rule "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+        "command": command_line("research.experiments.narrowed_rule", argv),
         "rule": rule.name,
         "seeds": [args.seed, args.seed + args.episodes - 1],
         "rule_mean_reward": plain.reward.mean,

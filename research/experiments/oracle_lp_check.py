@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
+from research.experiments.reports import command_line, save_report
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
 from tbmsim.evaluation import TEST_SEED_BASE
@@ -94,13 +94,6 @@ def lp_bound(config: SiteConfig, seed: int, milp_seconds: float = 0.0) -> tuple[
     return float(-res.fun), exact
 
 
-def save_report(path: Path, report: dict) -> None:
-    """Write the report as JSON and print it without its per-seed rows."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report, indent=1) + "\n", encoding="utf-8")
-    print(json.dumps({k: v for k, v in report.items() if k != "per_seed"}))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--strokes", type=int, default=100)
@@ -127,8 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     gaps = np.array([r["lp_minus_planner"] for r in rows])
     report = {
-        "command": "python -m research.experiments.oracle_lp_check "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+        "command": command_line("research.experiments.oracle_lp_check", argv),
         "strokes": args.strokes,
         "proved_optimal": int((gaps < 1e-6).sum()),
         "episodes": len(rows),

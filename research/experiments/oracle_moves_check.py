@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from research.experiments.oracle_lp_check import save_report
+from research.experiments.reports import command_line, save_report
 from tbmsim.actions import Move, Plan
 from tbmsim.config import SiteConfig
 from tbmsim.env import CutterChangingEnv
@@ -84,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
                      "seconds": time.perf_counter() - started})
         print(json.dumps(rows[-1]), flush=True)
     report = {
-        "command": "python -m research.experiments.oracle_moves_check "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+        "command": command_line("research.experiments.oracle_moves_check", argv),
         "mean_gain": float(np.mean([r["gain"] for r in rows])),
         "max_gain": float(np.max([r["gain"] for r in rows])),
         "per_seed": rows,

@@ -22,15 +22,14 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from research.experiments.oracle_lp_check import save_report
 from research.experiments.oracle_moves_check import lives_before_each_action
+from research.experiments.reports import command_line, save_report
 from tbmsim.actions import Plan
 from tbmsim.config import SiteConfig
 from tbmsim.evaluation import TEST_SEED_BASE
@@ -113,8 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         if pool is not None:
             pool.close()
     report = {
-        "command": "python -m research.experiments.oracle_narrow_check "
-        + shlex.join(sys.argv[1:] if argv is None else argv),
+        "command": command_line("research.experiments.oracle_narrow_check", argv),
         "life_price": args.life_price,
         "seeds": [tasks[0][0], tasks[-1][0]],
         "mean_gain": float(np.mean([r["gain"] for r in rows])),
